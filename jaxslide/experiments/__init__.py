@@ -1,0 +1,1 @@
+"""The paper's experiments as reproducible runs (SPEC §9)."""

@@ -1,0 +1,125 @@
+"""Experiment A (SPEC §9): contact control at several speeds against a static person.
+
+Qolo drives a linear DS towards an attractor 4.5 m ahead, straight at a braced adult
+(80 kg) placed so the bumper is hit at γ ≈ π/6, at 0.5, 0.75, 1.0 and 1.25 m/s, with the
+paper's gains (F_n = 45 N, M = 2 kg, λ_t = 0, λ_n = 0.5, ξ_max = 0.5 m/s, 200 Hz). Each
+repetition jitters the impact angle, the speed, the person's stance and the bumper friction,
+and draws new sensor noise.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from jaxslide.control.sliding_ds import CONTROLLERS, ControllerParams
+from jaxslide.metrics import METRIC_NAMES
+from jaxslide.model.scenarios import BEHAVIOURS, PEDESTRIAN_TYPES, Scenarios, build_scenarios
+from jaxslide.simulate import SimConfig, SimParams, simulate
+
+PAPER_SPEEDS = (0.5, 0.75, 1.0, 1.25)
+PAPER_IMPACT_ANGLE = math.pi / 6
+
+#: Table II of the paper: mean ± std contact force during sliding, per speed [N].
+PAPER_TABLE_II = {0.5: (42.74, 6.18), 0.75: (48.04, 9.01), 1.0: (52.51, 9.07), 1.25: (51.64, 15.37)}
+#: Transient time reported in the text: 1.06 ± 0.46 s below 1 m/s, 1.84 ± 0.75 s at 1.25 m/s.
+PAPER_TRANSIENT = {0.5: (1.06, 0.46), 0.75: (1.06, 0.46), 1.0: (1.06, 0.46), 1.25: (1.84, 0.75)}
+
+#: Jitter between repetitions (uniform ±): impact angle [rad], relative speed, stance.
+ANGLE_JITTER = 0.05
+SPEED_JITTER = 0.02
+STANCE_JITTER = 0.2
+FRICTION_RANGE = (0.25, 0.35)
+
+TABLE_KEYS = ("controller", "speed", "mean_force", "std_force", "peak_force",
+              "transient_time", "progress", "frozen_time")
+
+
+def paper_speed_scenarios(repetitions: int = 5, seed: int = 0,
+                          speeds=PAPER_SPEEDS) -> Scenarios:
+    """``len(speeds) × repetitions`` scenarios, speed-major (rows of one speed together)."""
+    rng = np.random.default_rng(seed)
+    n = len(speeds) * repetitions
+    speed = np.repeat(np.asarray(speeds, float), repetitions)
+    speed = speed * (1.0 + SPEED_JITTER * rng.uniform(-1, 1, n))
+    angle = PAPER_IMPACT_ANGLE + ANGLE_JITTER * rng.uniform(-1, 1, n)
+    return build_scenarios(
+        speed=speed, angle=angle, behaviour=np.full(n, BEHAVIOURS.index("static")),
+        ped_types=np.full((n, 1), PEDESTRIAN_TYPES.index("adult")),
+        walk_velocity=np.zeros((n, 2)), step_side=np.ones(n),
+        jitter=STANCE_JITTER * rng.uniform(-1, 1, (n, 1)),
+        friction=rng.uniform(*FRICTION_RANGE, n), offset=rng.normal(size=(n, 6)),
+        keys=rng.integers(0, 2**32, (n, 2), dtype=np.uint32), attractor_distance=4.5)
+
+
+def run_paper_speeds(repetitions: int = 5, seed: int = 0, controllers=CONTROLLERS,
+                     params: SimParams | None = None, config: SimConfig | None = None,
+                     record: bool = False):
+    """Simulate every controller on the same scenarios.
+
+    Returns (rows, results): one row per (controller, speed) with the mean ± std over the
+    repetitions of each metric, and the raw :class:`SimResult` per controller.
+    """
+    params = params or SimParams()
+    config = config or SimConfig(horizon=10.0)
+    if record:
+        config = SimConfig(**{**config.__dict__, "record": True})
+    scenarios = paper_speed_scenarios(repetitions, seed)
+    speeds = np.repeat(np.asarray(PAPER_SPEEDS), repetitions)
+    rows, results = [], {}
+    for name in controllers:
+        ctrl = params.controller
+        p = params.replace(controller=ControllerParams(
+            sliding=ctrl.sliding, admittance=ctrl.admittance, limits=ctrl.limits,
+            geometry=ctrl.geometry, temperature=ctrl.temperature, kind=name, mode=ctrl.mode,
+            speed_bound=ctrl.speed_bound, hysteresis=ctrl.hysteresis, time_step=ctrl.time_step))
+        result = jax.device_get(simulate(p, scenarios, config))
+        results[name] = result
+        m = result.metrics
+        for speed in PAPER_SPEEDS:
+            sel = np.isclose(speeds, speed)
+            row = {"controller": name, "speed": speed, "repetitions": int(sel.sum())}
+            for key in METRIC_NAMES:
+                values = np.asarray(getattr(m, key))[sel].astype(float)
+                row[key] = float(values.mean())
+                row[f"{key}_std"] = float(values.std())
+            # Table II reports the mean force and the spread of the force *during sliding*:
+            # pool the per-run means and per-run stds (law of total variance).
+            means = np.asarray(m.mean_force)[sel].astype(float)
+            stds = np.asarray(m.std_force)[sel].astype(float)
+            row["std_force"] = float(np.sqrt(np.mean(stds**2) + means.var()))
+            rows.append(row)
+    return rows, results
+
+
+def format_table(rows) -> str:
+    """The paper-comparison table as text."""
+    head = (f"{'controller':<11} {'speed':>5} | {'sliding force [N]':>17} {'paper':>14} | "
+            f"{'peak [N]':>8} | {'transient [s]':>13} {'paper':>11} | {'progress [m]':>12} | "
+            f"{'frozen [s]':>10} | {'settled':>7}")
+    lines = [head, "-" * len(head)]
+    for r in rows:
+        pm, ps = PAPER_TABLE_II[r["speed"]]
+        tm, ts = PAPER_TRANSIENT[r["speed"]]
+        paper_f = f"{pm:.2f} ± {ps:.2f}" if r["controller"] == "sliding_ds" else ""
+        paper_t = f"{tm:.2f} ± {ts:.2f}" if r["controller"] == "sliding_ds" else ""
+        lines.append(
+            f"{r['controller']:<11} {r['speed']:>5.2f} | "
+            f"{r['mean_force']:>8.2f} ± {r['std_force']:>6.2f} {paper_f:>14} | "
+            f"{r['peak_force']:>8.1f} | {r['transient_time']:>6.2f} ± {r['transient_time_std']:>4.2f} "
+            f"{paper_t:>11} | {r['progress']:>12.2f} | {r['frozen_time']:>10.2f} | "
+            f"{r['settled']:>7.2f}")
+    return "\n".join(lines)
+
+
+def write_results(rows, out_dir: Path) -> Path:
+    """``out_dir/results.json``: one row per (controller, speed), keys as in TABLE_KEYS plus
+    the other metrics and their ``*_std`` over repetitions."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    path = out_dir / "results.json"
+    path.write_text(json.dumps(rows, indent=2))
+    return path

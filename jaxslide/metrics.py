@@ -1,0 +1,212 @@
+"""Per-scenario metrics of SPEC §7, accumulated online inside the simulation scan.
+
+Online accumulation keeps memory independent of the horizon (no trajectory needs to be
+stored for a tuning batch). Definitions, with f(t) the normal contact force on the sensed
+bumper arc (what the paper's bumper measured; contacts on the rigid hull are reported
+separately) sampled at the 200 Hz control rate:
+
+- ``peak_force``: max f over the run [N].
+- ``onset_time``: first t with f > F_a [s]; ``contacted`` says whether it happened.
+- ``transient_time``: from onset until the start of the first window of ``hold`` seconds in
+  which |f - F_n| < ``band`` at every sample [s]. If that never happens, ``settled`` is
+  False and the transient is censored at the horizon (horizon - onset).
+- Sliding (active-compliance) phase: samples at or after the settle time with f above
+  ``contact_force``. ``mean_force``, ``std_force`` and ``force_error`` (mean of f - F_n)
+  are over that phase; if the run never settled they are over all contact samples after the
+  onset. ``sliding_time`` is the duration of that phase [s].
+- ``time_above_quasi_static`` / ``impulse_above_quasi_static``: time [s] and impulse
+  ∫ max(f_p - 130 N, 0) dt [N·s] above the ISO/TS 15066 lower-leg quasi-static limit, with
+  f_p the whole force on each pedestrian (bumper and hull), summed over pedestrians; the
+  same ``*_transient`` against the transient limit (260 N).
+- ``progress``: reduction of the distance from the planner's tracked point to the attractor
+  [m]; ``time_to_goal``: first time within ``goal_radius`` (horizon if never) [s];
+  ``reached_goal``; ``lateral_deviation``: max distance from the straight start–attractor
+  line [m]; ``frozen_time``: time with |v| < ``frozen_speed`` before reaching the goal [s].
+- ``secondary_collisions``: contact episodes (f_p > ``event_force``, separated by at least
+  ``reconnect_gap`` without contact) beyond the first, over all pedestrians.
+- ``hull_contact_time``: time with more than ``event_force`` on the rigid hull [s];
+  ``peak_hull_force``: the largest force on the hull [N].
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax.numpy as jnp
+
+from jaxslide.model.params import ISO_LOWER_LEG_QUASI_STATIC_LIMIT, ISO_LOWER_LEG_TRANSIENT_LIMIT
+from jaxslide.pytree import pytree_dataclass
+
+
+@dataclasses.dataclass(frozen=True)
+class MetricConfig:
+    """Thresholds of the metric definitions (static)."""
+
+    band: float = 20.0  # [N] transient ends when |f - F_n| < band ...
+    hold: float = 0.2  # [s] ... for this long
+    contact_force: float = 2.0  # [N] in contact (sliding-phase samples)
+    event_force: float = 5.0  # [N] contact episodes and hull contact
+    reconnect_gap: float = 0.25  # [s] separation that makes a new contact episode
+    quasi_static_limit: float = ISO_LOWER_LEG_QUASI_STATIC_LIMIT  # [N]
+    transient_limit: float = ISO_LOWER_LEG_TRANSIENT_LIMIT  # [N]
+    frozen_speed: float = 0.05  # [m/s]
+    goal_radius: float = 0.15  # [m]
+
+
+@pytree_dataclass
+class MetricState:
+    """Running accumulators for one scenario (all scalars unless noted)."""
+
+    peak: jnp.ndarray
+    contacted: jnp.ndarray
+    onset_time: jnp.ndarray
+    run: jnp.ndarray  # consecutive in-band samples since onset
+    run_sum: jnp.ndarray
+    run_sumsq: jnp.ndarray
+    settled: jnp.ndarray
+    settle_time: jnp.ndarray
+    phase: jnp.ndarray  # (3,) count, sum, sum of squares over the sliding phase
+    contact: jnp.ndarray  # (3,) the same over all contact samples after onset
+    iso: jnp.ndarray  # (4,) time/impulse above quasi-static, time/impulse above transient
+    frozen_time: jnp.ndarray
+    arrived: jnp.ndarray
+    arrival_time: jnp.ndarray
+    start: jnp.ndarray  # (2,) tracked point at t = 0
+    lateral: jnp.ndarray
+    last_distance: jnp.ndarray
+    gap: jnp.ndarray  # (P,) time since pedestrian p was last in contact [s]
+    episodes: jnp.ndarray  # (P,)
+    hull_time: jnp.ndarray
+    hull_peak: jnp.ndarray
+
+
+@pytree_dataclass
+class Metrics:
+    """SPEC §7 metrics of each scenario; every field has the batch shape (N,) (see module doc)."""
+
+    peak_force: jnp.ndarray
+    contacted: jnp.ndarray
+    onset_time: jnp.ndarray
+    transient_time: jnp.ndarray
+    settled: jnp.ndarray
+    mean_force: jnp.ndarray
+    std_force: jnp.ndarray
+    force_error: jnp.ndarray
+    sliding_time: jnp.ndarray
+    time_above_quasi_static: jnp.ndarray
+    impulse_above_quasi_static: jnp.ndarray
+    time_above_transient: jnp.ndarray
+    impulse_above_transient: jnp.ndarray
+    progress: jnp.ndarray
+    time_to_goal: jnp.ndarray
+    reached_goal: jnp.ndarray
+    lateral_deviation: jnp.ndarray
+    frozen_time: jnp.ndarray
+    secondary_collisions: jnp.ndarray
+    hull_contact_time: jnp.ndarray
+    peak_hull_force: jnp.ndarray
+
+
+METRIC_NAMES = tuple(f.name for f in dataclasses.fields(Metrics))
+
+
+def init_metric_state(point, attractor, n_pedestrians: int) -> MetricState:
+    z = jnp.zeros((), point.dtype)
+    return MetricState(
+        peak=z, contacted=z, onset_time=z, run=z, run_sum=z, run_sumsq=z, settled=z,
+        settle_time=z, phase=jnp.zeros(3, point.dtype), contact=jnp.zeros(3, point.dtype),
+        iso=jnp.zeros(4, point.dtype), frozen_time=z, arrived=z, arrival_time=z,
+        start=point, lateral=z, last_distance=jnp.linalg.norm(attractor - point),
+        gap=jnp.full((n_pedestrians,), 1e3, point.dtype),
+        episodes=jnp.zeros((n_pedestrians,), point.dtype), hull_time=z, hull_peak=z)
+
+
+def update_metric_state(cfg: MetricConfig, m: MetricState, *, time, dt, force_limit,
+                        activation_force, ped_forces, on_arc, speed, point,
+                        attractor) -> MetricState:
+    """Fold one control-period sample into the accumulators.
+
+    ped_forces: (P,) normal force per pedestrian [N];  on_arc: (P,) weight of the bumper arc
+        (a contact counts as on the bumper where it is above 0.5, else as on the hull)
+    speed: () robot forward speed [m/s];  point, attractor: (2,) tracked point and goal [m]
+    """
+    on_bumper = on_arc > 0.5
+    f = jnp.sum(jnp.where(on_bumper, ped_forces, 0.0))
+    hull_force = jnp.sum(jnp.where(on_bumper, 0.0, ped_forces))
+    onset_now = (f > activation_force) & (m.contacted < 0.5)
+    contacted = jnp.maximum(m.contacted, onset_now.astype(f.dtype))
+    onset_time = jnp.where(onset_now, time, m.onset_time)
+    after_onset = contacted > 0.5
+    in_band = after_onset & (jnp.abs(f - force_limit) < cfg.band)
+    run = jnp.where(in_band, m.run + 1.0, 0.0)
+    run_sum = jnp.where(in_band, m.run_sum + f, 0.0)
+    run_sumsq = jnp.where(in_band, m.run_sumsq + f * f, 0.0)
+    hold_steps = jnp.round(cfg.hold / dt)
+    settle_now = (m.settled < 0.5) & (run >= hold_steps)
+    settle_time = jnp.where(settle_now, time - (hold_steps - 1.0) * dt, m.settle_time)
+    in_contact = f > cfg.contact_force
+    sample = jnp.stack([jnp.ones_like(f), f, f * f])
+    phase = m.phase + jnp.where(settle_now, jnp.stack([run, run_sum, run_sumsq]), 0.0)
+    phase = phase + jnp.where((m.settled > 0.5) & in_contact, sample, 0.0)
+    settled = jnp.maximum(m.settled, settle_now.astype(f.dtype))
+    contact = m.contact + jnp.where(after_onset & in_contact, sample, 0.0)
+    iso = m.iso + dt * jnp.stack([
+        jnp.sum(ped_forces > cfg.quasi_static_limit).astype(f.dtype),
+        jnp.sum(jnp.maximum(ped_forces - cfg.quasi_static_limit, 0.0)),
+        jnp.sum(ped_forces > cfg.transient_limit).astype(f.dtype),
+        jnp.sum(jnp.maximum(ped_forces - cfg.transient_limit, 0.0))])
+
+    distance = jnp.linalg.norm(attractor - point)
+    arrive_now = (distance < cfg.goal_radius) & (m.arrived < 0.5)
+    frozen = (jnp.abs(speed) < cfg.frozen_speed) & (m.arrived < 0.5) & ~arrive_now
+    line = attractor - m.start
+    line = line / jnp.maximum(jnp.linalg.norm(line), 1e-9)
+    lateral = jnp.abs(line[0] * (point - m.start)[1] - line[1] * (point - m.start)[0])
+
+    touching = ped_forces > cfg.event_force
+    new_episode = touching & (m.gap > cfg.reconnect_gap)
+    return MetricState(
+        peak=jnp.maximum(m.peak, f), contacted=contacted, onset_time=onset_time, run=run,
+        run_sum=run_sum, run_sumsq=run_sumsq, settled=settled, settle_time=settle_time,
+        phase=phase, contact=contact, iso=iso,
+        frozen_time=m.frozen_time + dt * frozen.astype(f.dtype),
+        arrived=jnp.maximum(m.arrived, arrive_now.astype(f.dtype)),
+        arrival_time=jnp.where(arrive_now, time, m.arrival_time), start=m.start,
+        lateral=jnp.maximum(m.lateral, lateral), last_distance=distance,
+        gap=jnp.where(touching, 0.0, m.gap + dt),
+        episodes=m.episodes + new_episode.astype(f.dtype),
+        hull_time=m.hull_time + dt * (hull_force > cfg.event_force).astype(f.dtype),
+        hull_peak=jnp.maximum(m.hull_peak, hull_force))
+
+
+def _moments(stats):
+    count = jnp.maximum(stats[0], 1.0)
+    mean = stats[1] / count
+    var = jnp.maximum(stats[2] / count - mean * mean, 0.0)
+    return mean, jnp.sqrt(var + 1e-12) * (stats[0] > 1)
+
+
+def finalize_metrics(m: MetricState, *, horizon, dt, force_limit, attractor) -> Metrics:
+    """Turn the accumulators of one scenario into :class:`Metrics` (scalars)."""
+    settled = m.settled > 0.5
+    stats = jnp.where(settled, m.phase, m.contact)
+    mean, std = _moments(stats)
+    contacted = m.contacted > 0.5
+    transient = jnp.where(settled, m.settle_time - m.onset_time, horizon - m.onset_time)
+    total = jnp.sum(m.episodes)
+    start_distance = jnp.linalg.norm(attractor - m.start)
+    zero = jnp.zeros_like(mean)
+    return Metrics(
+        peak_force=m.peak, contacted=contacted,
+        onset_time=jnp.where(contacted, m.onset_time, horizon),
+        transient_time=jnp.where(contacted, transient, zero), settled=settled & contacted,
+        mean_force=mean, std_force=std,
+        force_error=jnp.where(stats[0] > 0, mean - force_limit, zero),
+        sliding_time=stats[0] * dt,
+        time_above_quasi_static=m.iso[0], impulse_above_quasi_static=m.iso[1],
+        time_above_transient=m.iso[2], impulse_above_transient=m.iso[3],
+        progress=start_distance - m.last_distance,
+        time_to_goal=jnp.where(m.arrived > 0.5, m.arrival_time, horizon),
+        reached_goal=m.arrived > 0.5, lateral_deviation=m.lateral, frozen_time=m.frozen_time,
+        secondary_collisions=jnp.maximum(total - 1.0, 0.0), hull_contact_time=m.hull_time,
+        peak_hull_force=m.hull_peak)

@@ -1,0 +1,205 @@
+"""Planar rigid-body backend: Qolo, its compliant bumper and the pedestrians (SPEC §6).
+
+Everything is a pure function of one scenario (no batch axis; ``vmap`` adds it). The
+physics runs ``substeps`` semi-implicit Euler steps inside each 200 Hz control period so
+the stiff leg–bumper contact stays stable.
+
+World frame W: the floor. Robot frame R: axle midpoint, x forward (SPEC §1).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from jaxslide.control.geometry import contact_wrench
+from jaxslide.model.params import PlantParams
+from jaxslide.model.scenarios import Scenarios
+from jaxslide.pytree import pytree_dataclass
+
+#: Angular margin over which the sensed arc fades into the rigid hull [rad].
+ARC_EDGE_WIDTH = 0.05
+#: Half-width of the sensed bumper arc: |γ| ≤ π/2 is the bumper, beyond is the hull.
+ARC_HALF_WIDTH = jnp.pi / 2
+
+
+@pytree_dataclass
+class PlantState:
+    """Physical state of one scenario.
+
+    pose: (3,) robot (x, y, θ) in W [m, m, rad];  velocity: (2,) body (v, ω) [m/s, rad/s]
+    ped_position, ped_velocity: (P, 2) pedestrian centres in W [m], [m/s]
+    sensor: (3,) lagged wrench transmitted to the F/T sensor (F_xS, F_yS, M_zS) [N, N, N·m]
+    time: () [s]
+    """
+
+    pose: jnp.ndarray
+    velocity: jnp.ndarray
+    ped_position: jnp.ndarray
+    ped_velocity: jnp.ndarray
+    sensor: jnp.ndarray
+    time: jnp.ndarray
+
+
+@pytree_dataclass
+class ContactInfo:
+    """Per-pedestrian contact quantities at one instant, all (P,) unless noted.
+
+    normal_force: f_n ≥ 0 [N];  friction_force: f_t along t [N];  angle: γ in R [rad]
+    penetration: δ [m];  on_arc: weight of the sensed bumper arc in [0, 1]
+    force_world: (P, 2) force the pedestrian applies to the robot, in W [N]
+    point_robot: (P, 2) contact point relative to the axle, in R [m]
+    """
+
+    normal_force: jnp.ndarray
+    friction_force: jnp.ndarray
+    angle: jnp.ndarray
+    penetration: jnp.ndarray
+    on_arc: jnp.ndarray
+    force_world: jnp.ndarray
+    point_robot: jnp.ndarray
+
+
+def init_plant_state(scenario: Scenarios) -> PlantState:
+    """Robot at its start pose, already driving at the nominal speed; pedestrians at rest
+    (or walking at their walking velocity)."""
+    dtype = scenario.robot_pose.dtype
+    return PlantState(
+        pose=scenario.robot_pose,
+        velocity=jnp.stack([scenario.nominal_speed, jnp.zeros((), dtype)]),
+        ped_position=scenario.ped_position,
+        ped_velocity=scenario.ped_velocity,
+        sensor=jnp.zeros(3, dtype),
+        time=jnp.zeros((), dtype),
+    )
+
+
+def _rotate(theta, v):
+    c, s = jnp.cos(theta), jnp.sin(theta)
+    return jnp.stack([c * v[..., 0] - s * v[..., 1], s * v[..., 0] + c * v[..., 1]], -1)
+
+
+def _cross(a, b):
+    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+
+
+def contact_forces(plant: PlantParams, scenario: Scenarios, state: PlantState) -> ContactInfo:
+    """Compliant contact between the bumper circle and every pedestrian's leg circle.
+
+    δ = r_b + r_p - |p - b|,  f_n = k δ_s (1 + β δ̇)_+ with δ_s = w softplus(δ / w) and
+    k = (k_body k_pad) / (k_body + k_pad);  f_t = -μ f_n tanh(v_t / ε).
+    """
+    geo, cm = plant.geometry, plant.contact
+    theta = state.pose[2]
+    heading = jnp.stack([jnp.cos(theta), jnp.sin(theta)])
+    centre = state.pose[:2] + geo.offset * heading
+    d = state.ped_position - centre  # (P, 2)
+    dist = jnp.sqrt(jnp.sum(d * d, -1) + 1e-12)
+    normal = d / dist[:, None]  # bumper outward normal at the contact, W
+    tangent = jnp.stack([-normal[:, 1], normal[:, 0]], -1)
+    penetration = geo.radius + scenario.ped_radius - dist
+    point_w = centre + geo.radius * normal
+    arm = point_w - state.pose[:2]
+    v, w = state.velocity[0], state.velocity[1]
+    point_velocity = v * heading + w * jnp.stack([-arm[:, 1], arm[:, 0]], -1)
+    relative = point_velocity - state.ped_velocity
+    rate = jnp.sum(relative * normal, -1)
+    slip = jnp.sum(relative * tangent, -1)
+
+    k_body = scenario.ped_body_stiffness
+    stiffness = k_body * cm.padding_stiffness / (k_body + cm.padding_stiffness)
+    depth = cm.onset_width * jax.nn.softplus(penetration / cm.onset_width)
+    dissipation = 0.05 * jax.nn.softplus((1.0 + cm.damping_ratio * rate) / 0.05)
+    normal_force = stiffness * depth * dissipation
+    friction_force = -scenario.friction * normal_force * jnp.tanh(slip / cm.friction_speed)
+    force_world = -normal_force[:, None] * normal + friction_force[:, None] * tangent
+
+    normal_r = _rotate(-theta, normal)
+    angle = jnp.arctan2(normal_r[:, 1], normal_r[:, 0])
+    on_arc = jax.nn.sigmoid((ARC_HALF_WIDTH - jnp.abs(angle)) / ARC_EDGE_WIDTH)
+    point_robot = _rotate(-theta, arm)
+    return ContactInfo(normal_force, friction_force, angle, penetration, on_arc,
+                       force_world, point_robot)
+
+
+def rigid_wrench(plant: PlantParams, contact: ContactInfo):
+    """(3,) wrench of all arc contacts as a rigid bumper would transmit it (SPEC §2, frame S)."""
+    w = contact_wrench(contact.angle, contact.normal_force, contact.friction_force, plant.geometry)
+    return jnp.sum(w * contact.on_arc[:, None], axis=0)
+
+
+def transmitted_wrench(plant: PlantParams, contact: ContactInfo):
+    """(3,) part of the arc contact wrench that reaches the F/T sensor (the rest bypasses it
+    through the padding and spring-loaded screws; see :class:`BumperSensor`)."""
+    s = plant.sensor
+    side = jnp.sin(contact.angle) ** 2
+    bypass = (s.bypass_base + s.bypass_side * side
+              + s.bypass_stiffening * jnp.tanh(contact.normal_force / s.stiffening_force))
+    w = contact_wrench(contact.angle, contact.normal_force, contact.friction_force, plant.geometry)
+    through = jnp.stack([1.0 - bypass, 1.0 - bypass, 1.0 - bypass - s.bypass_moment * side], -1)
+    return jnp.sum(w * through * contact.on_arc[:, None], axis=0)
+
+
+def sensor_reading(plant: PlantParams, scenario: Scenarios, state: PlantState,
+                   contact: ContactInfo, noise):
+    """(6,) raw F/T reading (F_x, F_y, F_z, M_x, M_y, M_z) in S, offset and noise included.
+
+    noise: (6,) standard-normal draws for this sample.
+    """
+    s = plant.sensor
+    fn = jnp.sum(contact.normal_force * contact.on_arc)
+    r = plant.geometry.radius
+    wrench = jnp.stack([state.sensor[0], state.sensor[1], s.crosstalk * fn,
+                        s.crosstalk * r * fn, s.crosstalk * r * fn, state.sensor[2]])
+    scale = jnp.array([1.0, 1.0, 1.0, 0.0, 0.0, 0.0]) * s.force_noise + jnp.array(
+        [0.0, 0.0, 0.0, 1.0, 1.0, 1.0]) * s.moment_noise
+    return wrench + s.offset_scale * scenario.sensor_offset + scale * noise
+
+
+def anchor(scenario: Scenarios, time):
+    """Where each pedestrian's stance holds them, and its velocity: (P, 2), (P, 2).
+
+    Walking: constant velocity. Adversarial: a smooth (cubic) step of ``ped_step`` starting
+    at ``ped_step_time`` and lasting ``ped_step_duration``.
+    """
+    u = jnp.clip((time - scenario.ped_step_time) / scenario.ped_step_duration, 0.0, 1.0)
+    shape = u * u * (3.0 - 2.0 * u)
+    dshape = 6.0 * u * (1.0 - u) / scenario.ped_step_duration
+    position = (scenario.ped_position + scenario.ped_velocity * time
+                + shape[:, None] * scenario.ped_step)
+    velocity = scenario.ped_velocity + dshape[:, None] * scenario.ped_step
+    return position, velocity
+
+
+def physics_step(plant: PlantParams, scenario: Scenarios, state: PlantState, command, dt):
+    """Advance one physics sub-step of length dt [s] under wheel command (v, ω) (2,)."""
+    contact = contact_forces(plant, scenario, state)
+    robot, servo = plant.robot, plant.servo
+    mass = robot.mass + robot.rider_mass
+    theta = state.pose[2]
+    heading = jnp.stack([jnp.cos(theta), jnp.sin(theta)])
+    force = jnp.sum(contact.force_world, 0)
+    arm_w = _rotate(theta, contact.point_robot)
+    torque = jnp.sum(_cross(arm_w, contact.force_world))
+    v, w = state.velocity[0], state.velocity[1]
+    drive = servo.max_drive_force * jnp.tanh(
+        mass * servo.speed_bandwidth * (command[0] - v) / servo.max_drive_force)
+    turn = servo.max_drive_torque * jnp.tanh(
+        robot.yaw_inertia * servo.turn_bandwidth * (command[1] - w) / servo.max_drive_torque)
+    # No lateral slip: the wheels absorb the lateral force; only its longitudinal part and
+    # its moment about the axle accelerate the robot.
+    v = v + dt * (drive + jnp.dot(heading, force)) / mass
+    w = w + dt * (turn + torque) / robot.yaw_inertia
+    pose = state.pose + dt * jnp.stack([v * heading[0], v * heading[1], w])
+
+    home, home_velocity = anchor(scenario, state.time)
+    ped_force = (-contact.force_world
+                 + scenario.ped_stance_stiffness[:, None] * (home - state.ped_position)
+                 + scenario.ped_stance_damping[:, None] * (home_velocity - state.ped_velocity))
+    ped_velocity = state.ped_velocity + dt * ped_force / scenario.ped_mass[:, None]
+    ped_position = state.ped_position + dt * ped_velocity
+
+    lag = plant.sensor.lag
+    sensor = state.sensor + (dt / (lag + dt)) * (transmitted_wrench(plant, contact) - state.sensor)
+    return PlantState(pose=pose, velocity=jnp.stack([v, w]), ped_position=ped_position,
+                      ped_velocity=ped_velocity, sensor=sensor, time=state.time + dt)

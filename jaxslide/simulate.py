@@ -1,0 +1,183 @@
+"""Closed-loop batched simulation: sensor → estimator → controller → physics (SPEC §6–7).
+
+``simulate(params, scenarios, config)`` runs every scenario for the whole horizon with one
+``lax.scan`` over 200 Hz control periods, ``vmap``ped over the batch, and returns the
+SPEC §7 metrics per scenario (and, with ``config.record``, the trajectories). Each control
+period: read the sensor, estimate the contact wrench, compute the planner's nominal command,
+run the controller, push the command through the latency queue, and integrate the physics
+``config.substeps`` times.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+
+from jaxslide.control.estimator import get_estimator
+from jaxslide.control.planner import LinearDS, nominal_command
+from jaxslide.control.sliding_ds import ControllerParams, controller_step, init_controller_state
+from jaxslide.metrics import (MetricConfig, Metrics, finalize_metrics, init_metric_state,
+                              update_metric_state)
+from jaxslide.model import planar
+from jaxslide.model.params import PlantParams
+from jaxslide.model.scenarios import Scenarios
+from jaxslide.pytree import pytree_dataclass
+
+BACKENDS = ("planar",)
+
+
+@pytree_dataclass
+class SimParams:
+    """Everything that may be tuned or perturbed: controller gains, plant, planner."""
+
+    controller: ControllerParams = ControllerParams()
+    plant: PlantParams = PlantParams()
+    planner: LinearDS = LinearDS()
+
+
+@dataclasses.dataclass(frozen=True)
+class SimConfig:
+    """Static simulation settings (part of the jit cache key).
+
+    horizon: simulated time [s];  substeps: physics steps per control period
+    latency_steps: command latency in control periods (sensing + estimation + bus)
+    estimator: name in jaxslide.control.estimator.ESTIMATORS;  backend: physics backend
+    record: also return per-step trajectories (memory ∝ batch × horizon)
+    remat: rematerialise each control period in the backward pass (memory ∝ horizon ×
+        carry only, at about one extra forward pass)
+    """
+
+    horizon: float = 10.0
+    substeps: int = 4
+    latency_steps: int = 3
+    estimator: str = "ideal"
+    backend: str = "planar"
+    record: bool = False
+    remat: bool = False
+    metrics: MetricConfig = MetricConfig()
+
+    def __post_init__(self):
+        if not 0.0 < self.horizon <= 600.0:
+            raise ValueError(f"horizon = {self.horizon} s is outside the allowed range (0, 600]")
+        if not 1 <= self.substeps <= 64:
+            raise ValueError(f"substeps = {self.substeps} is outside the allowed range [1, 64]")
+        if not 0 <= self.latency_steps <= 100:
+            raise ValueError(f"latency_steps = {self.latency_steps} is outside [0, 100]")
+        if self.backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
+        get_estimator(self.estimator)
+
+    def steps(self, time_step: float) -> int:
+        return int(round(self.horizon / time_step))
+
+
+@pytree_dataclass
+class Trajectory:
+    """Per-control-step record of one scenario (T = horizon steps; batch axis in front).
+
+    time: (T,) [s];  pose: (T, 3);  velocity: (T, 2) (v, ω);  command: (T, 2) controller
+    output;  nominal: (T, 2) planner command;  ped_position: (T, P, 2)
+    ped_force: (T, P) normal contact force [N];  contact_angle: (T, P) true γ [rad]
+    raw_wrench: (T, 6) F/T reading;  estimated_wrench: (T, 3) estimator output;
+    true_wrench: (T, 3) rigid-bumper wrench;  active: (T,) controller activation
+    """
+
+    time: jnp.ndarray
+    pose: jnp.ndarray
+    velocity: jnp.ndarray
+    command: jnp.ndarray
+    nominal: jnp.ndarray
+    ped_position: jnp.ndarray
+    ped_force: jnp.ndarray
+    contact_angle: jnp.ndarray
+    raw_wrench: jnp.ndarray
+    estimated_wrench: jnp.ndarray
+    true_wrench: jnp.ndarray
+    active: jnp.ndarray
+
+
+@pytree_dataclass
+class SimResult:
+    metrics: Metrics
+    trajectory: Trajectory | None = None
+
+
+def _tracked_point(params: SimParams, pose):
+    heading = jnp.stack([jnp.cos(pose[2]), jnp.sin(pose[2])])
+    return pose[:2] + params.planner.lookahead * heading
+
+
+def rollout(params: SimParams, scenario: Scenarios, config: SimConfig) -> SimResult:
+    """Simulate one scenario (no batch axis). See :func:`simulate`."""
+    ctrl = params.controller
+    dt_control = ctrl.time_step
+    dt = dt_control / config.substeps
+    n_steps = config.steps(dt_control)
+    estimator = get_estimator(config.estimator)
+    plant_state = planar.init_plant_state(scenario)
+    nominal0 = nominal_command(params.planner, plant_state.pose, scenario.attractor,
+                               scenario.nominal_speed)
+    carry0 = (
+        plant_state,
+        init_controller_state(nominal0),
+        estimator.init(),
+        jnp.broadcast_to(nominal0, (config.latency_steps, 2)),
+        init_metric_state(_tracked_point(params, plant_state.pose), scenario.attractor,
+                          scenario.ped_position.shape[0]),
+    )
+
+    def control_period(carry, k):
+        plant_state, ctrl_state, est_state, queue, mstate = carry
+        contact = planar.contact_forces(params.plant, scenario, plant_state)
+        noise = jax.random.normal(jax.random.fold_in(scenario.key, k), (6,))
+        raw = planar.sensor_reading(params.plant, scenario, plant_state, contact, noise)
+        truth = planar.rigid_wrench(params.plant, contact)
+        sensor_noise = noise[jnp.array([0, 1, 5])] * jnp.stack(
+            [params.plant.sensor.force_noise, params.plant.sensor.force_noise,
+             params.plant.sensor.moment_noise])
+        est_state, wrench = estimator.step(est_state, raw, truth, sensor_noise)
+        nominal = nominal_command(params.planner, plant_state.pose, scenario.attractor,
+                                  scenario.nominal_speed)
+        ctrl_state, command = controller_step(ctrl, ctrl_state, wrench, nominal)
+        if config.latency_steps > 0:
+            applied = queue[0]
+            queue = jnp.concatenate([queue[1:], command[None]], 0)
+        else:
+            applied = command
+
+        def sub(state, _):
+            return planar.physics_step(params.plant, scenario, state, applied, dt), None
+
+        new_plant, _ = jax.lax.scan(sub, plant_state, None, length=config.substeps)
+        mstate = update_metric_state(
+            config.metrics, mstate, time=plant_state.time, dt=dt_control,
+            force_limit=ctrl.sliding.force_limit, activation_force=ctrl.sliding.activation_force,
+            ped_forces=contact.normal_force, on_arc=contact.on_arc, speed=plant_state.velocity[0],
+            point=_tracked_point(params, plant_state.pose), attractor=scenario.attractor)
+        record = None
+        if config.record:
+            record = Trajectory(
+                time=plant_state.time, pose=plant_state.pose, velocity=plant_state.velocity,
+                command=command, nominal=nominal, ped_position=plant_state.ped_position,
+                ped_force=contact.normal_force, contact_angle=contact.angle, raw_wrench=raw,
+                estimated_wrench=wrench, true_wrench=truth, active=ctrl_state.active)
+        return (new_plant, ctrl_state, est_state, queue, mstate), record
+
+    body = jax.checkpoint(control_period) if config.remat else control_period
+    carry, trajectory = jax.lax.scan(body, carry0, jnp.arange(n_steps))
+    metrics = finalize_metrics(carry[4], horizon=n_steps * dt_control, dt=dt_control,
+                               force_limit=ctrl.sliding.force_limit, attractor=scenario.attractor)
+    return SimResult(metrics=metrics, trajectory=trajectory)
+
+
+@functools.partial(jax.jit, static_argnames=("config",))
+def simulate(params: SimParams, scenarios: Scenarios, config: SimConfig = SimConfig()) -> SimResult:
+    """Run every scenario of the batch (leading axis N) under the same parameters.
+
+    Returns :class:`SimResult` whose metrics have shape (N,) and, with ``config.record``,
+    trajectories of shape (N, T, ...).
+    """
+    return jax.vmap(rollout, in_axes=(None, 0, None))(params, scenarios, config)
