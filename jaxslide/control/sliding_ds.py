@@ -7,7 +7,8 @@ output to a new wheel command ``(v, ω)``:
     ξ̇_{d+1} = (T_s / M) ((F_n - F_c) n - D ξ̇_d) + (tᵀ ξ̇_u) t
     ξ̇'_{d+1} = ξ̇_{d+1} + (nᵀ ξ̇_u) n   if ⟨n, ξ̇_u⟩ < 0            (releasing contact)
     ξ̇'_{d+1} ← ξ̇'_{d+1} · ξ_max / max(|ξ̇'_{d+1}|, ξ_max)            (speed bound)
-    (v, ω) = J⁻¹ ξ̇'_{d+1}, active only while F_c > F_a, then Qolo's limits.
+    (v, ω) = J⁻¹ ξ̇'_{d+1}, active only while F_c > F_a, then Qolo's limits (speed ranges,
+    then acceleration).
 
 The paper prints ``(F_n + F_c)`` with a signed contact force; with F_c ≥ 0 the push
 magnitude, the consistent sign is ``F_n - F_c`` (SPEC §4).
@@ -154,7 +155,7 @@ class ControllerState:
 
 def init_controller_state(command) -> ControllerState:
     """State for a robot that is already following `command` (2,) [m/s, rad/s]."""
-    command = jnp.asarray(command, dtype=jnp.float32)
+    command = jnp.asarray(command, dtype=jnp.result_type(float))
     zero = jnp.zeros(command.shape[:-1], command.dtype)
     return ControllerState(command=command, active=zero, frozen=zero, normal_speed=zero)
 
@@ -189,17 +190,20 @@ def sliding_ds_velocity(gains: SlidingDSGains, gamma, contact_force, xi_nominal,
 
 
 def apply_limits(command, previous, limits: RobotLimits, time_step, mode="exact", temperature=1.0):
-    """Acceleration limits relative to `previous`, then the speed and turn-rate ranges.
+    """Qolo's speed and turn-rate ranges, then the acceleration limits relative to `previous`.
 
     command, previous: (2,) (v, ω) [m/s, rad/s] → (2,) within the limits.
+    In this order both limits hold exactly in both modes: the ranged command lies inside the
+    range, and the rate-limited output lies between it and the previous output (the smooth
+    clip is monotone, zero at zero and never longer than its input), so it stays in range.
     """
     vw, ww = temperature * SPEED_WIDTH, temperature * TURN_RATE_WIDTH
     dv_max = limits.max_acceleration * time_step
     dw_max = limits.max_angular_acceleration * time_step
-    v = previous[0] + smooth.clip(command[0] - previous[0], -dv_max, dv_max, vw * 0.1, mode)
-    w = previous[1] + smooth.clip(command[1] - previous[1], -dw_max, dw_max, ww * 0.1, mode)
-    v = smooth.clip(v, limits.min_speed, limits.max_speed, vw, mode)
-    w = smooth.clip(w, -limits.max_turn_rate, limits.max_turn_rate, ww, mode)
+    v = smooth.clip(command[0], limits.min_speed, limits.max_speed, vw, mode)
+    w = smooth.clip(command[1], -limits.max_turn_rate, limits.max_turn_rate, ww, mode)
+    v = previous[0] + smooth.clip(v - previous[0], -dv_max, dv_max, vw * 0.1, mode)
+    w = previous[1] + smooth.clip(w - previous[1], -dw_max, dw_max, ww * 0.1, mode)
     return jnp.stack([v, w])
 
 

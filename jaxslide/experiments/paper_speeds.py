@@ -123,3 +123,68 @@ def write_results(rows, out_dir: Path) -> Path:
     path = out_dir / "results.json"
     path.write_text(json.dumps(rows, indent=2))
     return path
+
+
+def plot_results(results, out_dir: Path, repetitions: int, controllers=("sliding_ds", "freeze"),
+                 force_limit: float = 45.0) -> list[Path]:
+    """Write ``force_vs_time.png`` (bumper force against time from onset, per speed) and
+    ``paths.png`` (robot and pedestrian paths, per speed). Needs recorded trajectories."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    colors = {"sliding_ds": "tab:blue", "freeze": "tab:red", "none": "tab:gray",
+              "admittance": "tab:green"}
+    fig, axes = plt.subplots(1, len(PAPER_SPEEDS), figsize=(4 * len(PAPER_SPEEDS), 3.4),
+                             sharey=True)
+    for col, speed in enumerate(PAPER_SPEEDS):
+        ax = axes[col]
+        for name in controllers:
+            tr = results[name].trajectory
+            for rep in range(repetitions):
+                i = col * repetitions + rep
+                force = np.asarray(tr.ped_force[i]).sum(-1)
+                t = np.asarray(tr.time[i])
+                onset = results[name].metrics.onset_time[i]
+                ax.plot(t - onset, force, color=colors.get(name, "k"), lw=0.8, alpha=0.8,
+                        label=name if rep == 0 else None)
+        ax.axhline(force_limit, color="k", ls="--", lw=0.8, label="F_n")
+        ax.axhline(65.0, color="k", ls=":", lw=0.8, label="65 N")
+        ax.set_xlim(-0.2, 4.0)
+        ax.set_title(f"{speed} m/s")
+        ax.set_xlabel("time from contact onset [s]")
+        if col == 0:
+            ax.set_ylabel("bumper contact force [N]")
+            ax.legend(fontsize=7)
+    fig.tight_layout()
+    force_path = out_dir / "force_vs_time.png"
+    fig.savefig(force_path, dpi=110)
+    plt.close(fig)
+
+    fig, axes = plt.subplots(len(PAPER_SPEEDS), 1, figsize=(9, 2.4 * len(PAPER_SPEEDS)),
+                             sharex=True)
+    for row, speed in enumerate(PAPER_SPEEDS):
+        ax = axes[row]
+        for name in controllers:
+            tr = results[name].trajectory
+            for rep in range(repetitions):
+                i = row * repetitions + rep
+                pose = np.asarray(tr.pose[i])
+                ax.plot(pose[:, 0], pose[:, 1], color=colors.get(name, "k"), lw=0.8,
+                        label=f"robot ({name})" if rep == 0 else None)
+                ped = np.asarray(tr.ped_position[i, :, 0])
+                ax.plot(ped[:, 0], ped[:, 1], color="tab:orange", lw=1.5,
+                        label="pedestrian" if rep == 0 and name == controllers[0] else None)
+        ax.plot([4.5], [0.0], "g*", ms=10, label="attractor")
+        ax.set_aspect("equal")
+        ax.set_ylabel(f"{speed} m/s\ny [m]")
+        if row == 0:
+            ax.legend(fontsize=7, ncol=4, loc="upper left")
+    axes[-1].set_xlabel("x [m]")
+    fig.tight_layout()
+    path_path = out_dir / "paths.png"
+    fig.savefig(path_path, dpi=110)
+    plt.close(fig)
+    return [force_path, path_path]

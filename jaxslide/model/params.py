@@ -33,20 +33,31 @@ class RobotBody:
 
 @pytree_dataclass
 class WheelServo:
-    """Wheel drives as velocity servos with finite bandwidth and saturation.
+    """Wheel drives as PI velocity servos with finite bandwidth and smooth saturation.
 
-    Drive force F = F_max tanh(m k_v (v_cmd - v) / F_max): a proportional servo of bandwidth
-    k_v that saturates smoothly at the motors' force limit; likewise for yaw. An impact thus
-    decelerates the robot and the servo pushes back up to F_max.
+    Demanded acceleration u = k_v e + k_i ∫e (e = v_cmd - v), applied as the drive force
+    F = F_max tanh(m u / F_max); likewise for yaw with k_ω, k_iω, τ_max. Back-calculation
+    anti-windup bleeds the integral while saturated (İ = e + c_aw (F/m - u) / k_v). An impact
+    thus decelerates the robot and the servo pushes back up to F_max; the integral removes
+    the steady-state velocity error a pure P servo has while pushing against a contact.
 
     speed_bandwidth: () k_v [1/s];  turn_bandwidth: () k_ω [1/s]
-    max_drive_force: () F_max [N];  max_drive_torque: () τ_max [N·m]
+    max_drive_force: () F_max [N] (120: both hub motors' current limit, ≈ 2.7 m/s² for
+        45 kg, above the 2 m/s² command limit; was 180, too strong for Qolo's drives)
+    max_drive_torque: () τ_max [N·m]
+    speed_integral_gain, turn_integral_gain: () k_i, k_iω [1/s²] (40: PI zero at
+        k_i/k_v ≈ 2.7 rad/s, well below the 15 rad/s bandwidth, as in a wheel-drive velocity
+        loop; new, was a pure P servo that left a ~0.06 m/s error while pushing)
+    windup_gain: () c_aw [-] (1: the integral alone saturates at the force limit)
     """
 
     speed_bandwidth: float = 15.0
     turn_bandwidth: float = 15.0
-    max_drive_force: float = 180.0
+    max_drive_force: float = 120.0
     max_drive_torque: float = 60.0
+    speed_integral_gain: float = 40.0
+    turn_integral_gain: float = 40.0
+    windup_gain: float = 1.0
 
 
 @pytree_dataclass

@@ -30,6 +30,7 @@ class PlantState:
     pose: (3,) robot (x, y, θ) in W [m, m, rad];  velocity: (2,) body (v, ω) [m/s, rad/s]
     ped_position, ped_velocity: (P, 2) pedestrian centres in W [m], [m/s]
     sensor: (3,) lagged wrench transmitted to the F/T sensor (F_xS, F_yS, M_zS) [N, N, N·m]
+    servo_integral: (2,) integral of the wheel servos' (v, ω) tracking error [m, rad]
     time: () [s]
     """
 
@@ -38,6 +39,7 @@ class PlantState:
     ped_position: jnp.ndarray
     ped_velocity: jnp.ndarray
     sensor: jnp.ndarray
+    servo_integral: jnp.ndarray
     time: jnp.ndarray
 
 
@@ -70,6 +72,7 @@ def init_plant_state(scenario: Scenarios) -> PlantState:
         ped_position=scenario.ped_position,
         ped_velocity=scenario.ped_velocity,
         sensor=jnp.zeros(3, dtype),
+        servo_integral=jnp.zeros(2, dtype),
         time=jnp.zeros((), dtype),
     )
 
@@ -171,6 +174,24 @@ def anchor(scenario: Scenarios, time):
     return position, velocity
 
 
+def _servo(servo, mass, inertia, error, integral):
+    """PI wheel servos with smooth saturation and back-calculation anti-windup.
+
+    error, integral: (2,) (v, ω) tracking error [m/s, rad/s] and its integral [m, rad].
+    Demanded acceleration u = k_p e + k_i I (per axis), applied as F = F_max tanh(m u / F_max)
+    (likewise τ for yaw). Returns (drive force [N], turn torque [N·m], (2,) anti-windup
+    correction of İ: c_aw (a_applied - u) / k_p, which bleeds the integral while saturated;
+    with c_aw = 1 the integral term alone settles at the saturation limit, k_i I → a_max).
+    """
+    gain = jnp.stack([servo.speed_bandwidth, servo.turn_bandwidth])
+    ki = jnp.stack([servo.speed_integral_gain, servo.turn_integral_gain])
+    limit = jnp.stack([servo.max_drive_force / mass, servo.max_drive_torque / inertia])
+    demand = gain * error + ki * integral
+    applied = limit * jnp.tanh(demand / limit)
+    windup = servo.windup_gain * (applied - demand) / gain
+    return mass * applied[0], inertia * applied[1], windup
+
+
 def physics_step(plant: PlantParams, scenario: Scenarios, state: PlantState, command, dt):
     """Advance one physics sub-step of length dt [s] under wheel command (v, ω) (2,)."""
     contact = contact_forces(plant, scenario, state)
@@ -182,10 +203,8 @@ def physics_step(plant: PlantParams, scenario: Scenarios, state: PlantState, com
     arm_w = _rotate(theta, contact.point_robot)
     torque = jnp.sum(_cross(arm_w, contact.force_world))
     v, w = state.velocity[0], state.velocity[1]
-    drive = servo.max_drive_force * jnp.tanh(
-        mass * servo.speed_bandwidth * (command[0] - v) / servo.max_drive_force)
-    turn = servo.max_drive_torque * jnp.tanh(
-        robot.yaw_inertia * servo.turn_bandwidth * (command[1] - w) / servo.max_drive_torque)
+    error = command - state.velocity
+    drive, turn, windup = _servo(servo, mass, robot.yaw_inertia, error, state.servo_integral)
     # No lateral slip: the wheels absorb the lateral force; only its longitudinal part and
     # its moment about the axle accelerate the robot.
     v = v + dt * (drive + jnp.dot(heading, force)) / mass
@@ -193,13 +212,17 @@ def physics_step(plant: PlantParams, scenario: Scenarios, state: PlantState, com
     pose = state.pose + dt * jnp.stack([v * heading[0], v * heading[1], w])
 
     home, home_velocity = anchor(scenario, state.time)
-    ped_force = (-contact.force_world
-                 + scenario.ped_stance_stiffness[:, None] * (home - state.ped_position)
-                 + scenario.ped_stance_damping[:, None] * (home_velocity - state.ped_velocity))
+    stance = (scenario.ped_stance_stiffness[:, None] * (home - state.ped_position)
+              + scenario.ped_stance_damping[:, None] * (home_velocity - state.ped_velocity))
+    # A person's stance force saturates (they step or give way): smooth cap at ped_max_force.
+    ratio = jnp.sum(stance * stance, -1) / scenario.ped_max_force**2
+    ped_force = -contact.force_world + stance / jnp.sqrt(1.0 + ratio)[:, None]
     ped_velocity = state.ped_velocity + dt * ped_force / scenario.ped_mass[:, None]
     ped_position = state.ped_position + dt * ped_velocity
 
     lag = plant.sensor.lag
     sensor = state.sensor + (dt / (lag + dt)) * (transmitted_wrench(plant, contact) - state.sensor)
+    integral = state.servo_integral + dt * (error + windup)
     return PlantState(pose=pose, velocity=jnp.stack([v, w]), ped_position=ped_position,
-                      ped_velocity=ped_velocity, sensor=sensor, time=state.time + dt)
+                      ped_velocity=ped_velocity, sensor=sensor, servo_integral=integral,
+                      time=state.time + dt)

@@ -29,9 +29,17 @@ BEHAVIOURS = ("static", "walking", "adversarial")
 #: ISO/TS 15066 shin value for both; ISO gives no child values, so the child differs in
 #: mass, leg radius and stance only.
 PEDESTRIAN_BODY = {
-    # mass [kg], leg-pair radius [m], stance stiffness [N/m], stance damping [N·s/m]
-    "adult": dict(mass=80.0, radius=0.12, stance_stiffness=2000.0, stance_damping=600.0),
-    "child": dict(mass=30.0, radius=0.08, stance_stiffness=800.0, stance_damping=250.0),
+    # mass [kg], leg-pair radius [m], stance stiffness [N/m], stance damping [N·s/m],
+    # largest stance force when braced / when walking [N].
+    # Adult radius 0.18: circle enclosing both shins at bumper height (hip-width stance,
+    # ≈ 0.36 m across the pair). Stance 1000 N/m, 800 N·s/m: a braced adult yields a few cm
+    # under ~50 N and recovers over ~0.8 s. A braced adult resists up to ~250 N before
+    # stepping; a walker who bumps into something pushes on with ~60 N, not with the
+    # full stance (walkers track their walking velocity, with no position spring).
+    "adult": dict(mass=80.0, radius=0.18, stance_stiffness=1000.0, stance_damping=800.0,
+                  braced_force=250.0, walking_force=60.0),
+    "child": dict(mass=30.0, radius=0.08, stance_stiffness=800.0, stance_damping=250.0,
+                  braced_force=100.0, walking_force=25.0),
 }
 
 
@@ -45,6 +53,8 @@ class Scenarios:
     ped_position: (N, P, 2) initial centre [m];  ped_velocity: (N, P, 2) walking velocity [m/s]
     ped_radius, ped_mass: (N, P) [m], [kg];  ped_body_stiffness: (N, P) [N/m]
     ped_stance_stiffness, ped_stance_damping: (N, P) braced stance [N/m], [N·s/m]
+        (a walker has no stance spring: it tracks its walking velocity through the damping)
+    ped_max_force: (N, P) largest force the stance (or the walking intent) exerts [N]
     ped_step: (N, P, 2) adversarial step displacement [m] (0: no step)
     ped_step_time, ped_step_duration: (N, P) start and duration of the step [s]
     ped_type: (N, P) int index into PEDESTRIAN_TYPES;  behaviour: (N,) index into BEHAVIOURS
@@ -63,6 +73,7 @@ class Scenarios:
     ped_body_stiffness: jnp.ndarray
     ped_stance_stiffness: jnp.ndarray
     ped_stance_damping: jnp.ndarray
+    ped_max_force: jnp.ndarray
     ped_step: jnp.ndarray
     ped_step_time: jnp.ndarray
     ped_step_duration: jnp.ndarray
@@ -203,7 +214,8 @@ def load_config(path: str | Path) -> dict[str, Any]:
 
 def _pedestrian_columns(types: np.ndarray, jitter: np.ndarray) -> dict[str, np.ndarray]:
     cols = {}
-    for field in ("mass", "radius", "stance_stiffness", "stance_damping"):
+    for field in ("mass", "radius", "stance_stiffness", "stance_damping", "braced_force",
+                  "walking_force"):
         base = np.array([PEDESTRIAN_BODY[PEDESTRIAN_TYPES[t]][field] for t in types.ravel()])
         cols[field] = base.reshape(types.shape)
     cols["stance_stiffness"] = cols["stance_stiffness"] * (1.0 + jitter)
@@ -282,8 +294,11 @@ def build_scenarios(*, speed, angle, behaviour, ped_types, walk_velocity, step_s
         ahead = 1.85 + 0.65 * u[:, 1:, 0]
         lateral = np.sign(u[:, 1:, 1] + 1e-9) * (1.25 + 0.35 * np.abs(u[:, 1:, 1]))
         position[:, 1:] = np.stack([ahead, lateral], -1)
+    is_walker = np.zeros((n, p), bool)
+    is_walker[:, 0] = walking
     zeros = np.zeros(n)
-    as32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+    # Default float: float32, or float64 under jax.enable_x64 (gradient checks).
+    as32 = lambda x: jnp.asarray(x, jnp.result_type(float))  # noqa: E731
     return Scenarios(
         nominal_speed=as32(speed), impact_angle=as32(angle),
         robot_pose=as32(np.stack([zeros, zeros, zeros], -1)),
@@ -291,8 +306,9 @@ def build_scenarios(*, speed, angle, behaviour, ped_types, walk_velocity, step_s
         ped_position=as32(position), ped_velocity=as32(velocity),
         ped_radius=as32(radius), ped_mass=as32(cols["mass"]),
         ped_body_stiffness=as32(np.full((n, p), ISO_SHIN_STIFFNESS)),
-        ped_stance_stiffness=as32(cols["stance_stiffness"]),
+        ped_stance_stiffness=as32(np.where(is_walker, 0.0, cols["stance_stiffness"])),
         ped_stance_damping=as32(cols["stance_damping"]),
+        ped_max_force=as32(np.where(is_walker, cols["walking_force"], cols["braced_force"])),
         ped_step=as32(step), ped_step_time=as32(step_time),
         ped_step_duration=as32(step_duration),
         ped_type=jnp.asarray(ped_types, jnp.int32), behaviour=jnp.asarray(behaviour, jnp.int32),

@@ -1,0 +1,130 @@
+"""The one validated boundary from a run config file (TOML) to pytrees (STYLE.md rule 4).
+
+A run config has up to three tables; every field is optional and defaults to the value
+below (``configs/default.toml`` spells them all out)::
+
+    [scenarios]     # ScenarioConfig: how many collision scenarios, which conditions
+    [simulation]    # SimConfig: horizon [s], substeps, latency_steps, estimator
+    [controller]    # kind, mode, temperature, speed_bound, hysteresis
+    [controller.gains]   # SlidingDSGains, each within GAIN_RANGES (SPEC §4)
+
+Unknown keys and out-of-range values raise :class:`ConfigError` naming the field, the value
+and the allowed range, before anything is traced.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+from typing import Any
+
+from jaxslide.control.smooth import MODES
+from jaxslide.control.sliding_ds import (CONTROLLERS, GAIN_RANGES, SPEED_BOUNDS, ControllerParams,
+                                         SlidingDSGains)
+from jaxslide.control.estimator import ESTIMATORS
+from jaxslide.model.scenarios import (ConfigError, ScenarioConfig, load_config,
+                                      scenario_config_from_dict)
+from jaxslide.simulate import SimConfig, SimParams
+
+SIMULATION_RANGES = {"horizon": (0.01, 600.0), "substeps": (1, 64), "latency_steps": (0, 100)}
+
+
+@dataclasses.dataclass(frozen=True)
+class RunConfig:
+    params: SimParams
+    sim: SimConfig
+    scenarios: ScenarioConfig
+
+
+def _unknown(section: str, table: dict, known) -> None:
+    extra = sorted(set(table) - set(known))
+    if extra:
+        raise ConfigError(f"{section}: unknown field(s) {extra}; known fields: {sorted(known)}")
+
+
+def _number(section, name, value, lo, hi, integer=False):
+    ok_type = isinstance(value, int) if integer else isinstance(value, (int, float))
+    if isinstance(value, bool) or not ok_type or (not integer and not math.isfinite(value)):
+        kind = "an integer" if integer else "a number"
+        raise ConfigError(f"{section}.{name}: expected {kind} in [{lo}, {hi}], got {value!r}")
+    if not lo <= value <= hi:
+        raise ConfigError(f"{section}.{name} = {value} is outside the allowed range [{lo}, {hi}]")
+    return value
+
+
+def _choice(section, name, value, allowed):
+    if value not in allowed:
+        raise ConfigError(f"{section}.{name} = {value!r} is not one of {list(allowed)}")
+    return value
+
+
+def gains_from_dict(table: dict[str, Any], section: str = "controller.gains") -> SlidingDSGains:
+    """SlidingDSGains from a table; each gain must lie in its SPEC §4 range."""
+    _unknown(section, table, GAIN_RANGES)
+    values = {k: float(_number(section, k, v, *GAIN_RANGES[k])) for k, v in table.items()}
+    gains = SlidingDSGains(**values)
+    if gains.release_force > gains.activation_force:
+        raise ConfigError(f"{section}.release_force = {gains.release_force} must not exceed "
+                          f"activation_force = {gains.activation_force}")
+    return gains
+
+
+def controller_from_dict(table: dict[str, Any]) -> ControllerParams:
+    table = dict(table)
+    gains = gains_from_dict(table.pop("gains", {}))
+    known = ("kind", "mode", "temperature", "speed_bound", "hysteresis")
+    _unknown("controller", table, known)
+    kwargs: dict[str, Any] = {}
+    if "kind" in table:
+        kwargs["kind"] = _choice("controller", "kind", table["kind"], CONTROLLERS)
+    if "mode" in table:
+        kwargs["mode"] = _choice("controller", "mode", table["mode"], MODES)
+    if "speed_bound" in table:
+        kwargs["speed_bound"] = _choice("controller", "speed_bound", table["speed_bound"],
+                                        SPEED_BOUNDS)
+    if "temperature" in table:
+        kwargs["temperature"] = float(_number("controller", "temperature", table["temperature"],
+                                              1e-4, 100.0))
+    if "hysteresis" in table:
+        if not isinstance(table["hysteresis"], bool):
+            raise ConfigError(f"controller.hysteresis: expected true or false, got "
+                              f"{table['hysteresis']!r}")
+        kwargs["hysteresis"] = table["hysteresis"]
+    return ControllerParams(sliding=gains, **kwargs)
+
+
+def simulation_from_dict(table: dict[str, Any]) -> SimConfig:
+    known = (*SIMULATION_RANGES, "estimator")
+    _unknown("simulation", table, known)
+    kwargs: dict[str, Any] = {}
+    for name, (lo, hi) in SIMULATION_RANGES.items():
+        if name in table:
+            kwargs[name] = _number("simulation", name, table[name], lo, hi,
+                                   integer=name != "horizon")
+    if "horizon" in kwargs:
+        kwargs["horizon"] = float(kwargs["horizon"])
+    if "estimator" in table:
+        kwargs["estimator"] = _choice("simulation", "estimator", table["estimator"],
+                                      sorted(ESTIMATORS))
+    return SimConfig(**kwargs)
+
+
+def run_config_from_dict(data: dict[str, Any]) -> RunConfig:
+    _unknown("config", data, ("scenarios", "simulation", "controller"))
+    for key in data:
+        if not isinstance(data[key], dict):
+            raise ConfigError(f"config: [{key}] must be a table, got {data[key]!r}")
+    return RunConfig(
+        params=SimParams(controller=controller_from_dict(data.get("controller", {}))),
+        sim=simulation_from_dict(data.get("simulation", {})),
+        scenarios=scenario_config_from_dict(data.get("scenarios", {})),
+    )
+
+
+def load_run_config(path: str | Path) -> RunConfig:
+    """Read and validate a run config file; errors name the file and the field."""
+    try:
+        return run_config_from_dict(load_config(path))
+    except ConfigError as e:
+        raise ConfigError(f"{path}: {e}") from None
