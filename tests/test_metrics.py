@@ -1,0 +1,94 @@
+"""Online metrics (accumulated inside the scan) against a plain NumPy computation from the
+recorded trajectory, with the definitions of jaxslide/metrics.py written out again."""
+
+import numpy as np
+import jax
+
+from jaxslide.metrics import MetricConfig
+from jaxslide.model.planar import ARC_EDGE_WIDTH, ARC_HALF_WIDTH
+from jaxslide.model.scenarios import ScenarioConfig, generate_scenarios
+from jaxslide.experiments.paper_speeds import paper_speed_scenarios
+from jaxslide.simulate import SimConfig, SimParams, simulate
+
+METRIC_RTOL = 1e-4
+METRIC_ATOL = 1e-3
+
+
+def reference_metrics(tr, i, attractor, cfg: MetricConfig, f_n=45.0, f_a=15.0, dt=0.005,
+                      lookahead=0.3):
+    force = np.asarray(tr.ped_force[i], np.float64)  # (T, P)
+    angle = np.asarray(tr.contact_angle[i], np.float64)
+    on_arc = 1.0 / (1.0 + np.exp(-(float(ARC_HALF_WIDTH) - np.abs(angle)) / ARC_EDGE_WIDTH))
+    bumper = np.where(on_arc > 0.5, force, 0.0).sum(-1)
+    hull = np.where(on_arc > 0.5, 0.0, force).sum(-1)
+    T = bumper.size
+    t = np.arange(T) * dt
+    out = {"peak_force": bumper.max(), "peak_hull_force": hull.max(),
+           "hull_contact_time": dt * np.sum(hull > cfg.event_force)}
+    above = np.nonzero(bumper > f_a)[0]
+    hold = int(round(cfg.hold / dt))
+    mask_after = np.zeros(T, bool)
+    settle = None
+    if above.size:
+        onset = above[0]
+        out["onset_time"] = t[onset]
+        mask_after[onset:] = True
+        in_band = mask_after & (np.abs(bumper - f_n) < cfg.band)
+        for k in range(onset, T - hold + 1):
+            if in_band[k:k + hold].all():
+                settle = k
+                break
+        out["transient_time"] = (t[settle] if settle is not None else T * dt) - t[onset]
+    else:
+        out["onset_time"] = T * dt
+        out["transient_time"] = 0.0
+    in_contact = bumper > cfg.contact_force
+    if settle is not None:
+        phase = in_contact & (np.arange(T) >= settle)
+    else:
+        phase = in_contact & mask_after
+    vals = bumper[phase]
+    out["mean_force"] = vals.mean() if vals.size else 0.0
+    out["std_force"] = vals.std() if vals.size > 1 else 0.0
+    out["sliding_time"] = dt * vals.size
+    out["time_above_quasi_static"] = dt * np.sum(force > cfg.quasi_static_limit)
+    out["impulse_above_quasi_static"] = dt * np.sum(np.maximum(force - cfg.quasi_static_limit, 0))
+    pose = np.asarray(tr.pose[i], np.float64)
+    point = pose[:, :2] + lookahead * np.stack([np.cos(pose[:, 2]), np.sin(pose[:, 2])], -1)
+    dist = np.linalg.norm(attractor - point, axis=-1)
+    arrived = np.nonzero(dist < cfg.goal_radius)[0]
+    first = arrived[0] if arrived.size else T
+    out["time_to_goal"] = t[first] if arrived.size else T * dt
+    out["progress"] = dist[0] - dist[-1]
+    speed = np.asarray(tr.velocity[i, :, 0])
+    out["frozen_time"] = dt * np.sum((np.abs(speed[:first]) < cfg.frozen_speed))
+    line = (attractor - point[0]) / np.linalg.norm(attractor - point[0])
+    rel = point - point[0]
+    out["lateral_deviation"] = np.max(np.abs(line[0] * rel[:, 1] - line[1] * rel[:, 0]))
+    episodes = 0
+    for p in range(force.shape[1]):
+        gap = 1e3
+        for k in range(T):
+            touching = force[k, p] > cfg.event_force
+            if touching and gap > cfg.reconnect_gap:
+                episodes += 1
+            gap = 0.0 if touching else gap + dt
+    out["secondary_collisions"] = max(episodes - 1, 0)
+    return out
+
+
+def test_online_metrics_match_the_offline_reference():
+    cfg = SimConfig(horizon=6.0, record=True)
+    scenarios = [paper_speed_scenarios(repetitions=1, seed=2),
+                 generate_scenarios(ScenarioConfig(count=8, seed=5, bystanders=2))]
+    checked = 0
+    for sc in scenarios:
+        res = jax.device_get(simulate(SimParams(), sc, cfg))
+        for i in range(sc.size):
+            ref = reference_metrics(res.trajectory, i, np.asarray(sc.attractor[i]), cfg.metrics)
+            for key, value in ref.items():
+                got = float(np.asarray(getattr(res.metrics, key))[i])
+                np.testing.assert_allclose(got, value, rtol=METRIC_RTOL, atol=METRIC_ATOL,
+                                           err_msg=f"scenario {i}: {key}")
+            checked += 1
+    assert checked == 12
