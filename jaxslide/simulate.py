@@ -110,6 +110,29 @@ def _tracked_point(params: SimParams, pose):
     return pose[:2] + params.planner.lookahead * heading
 
 
+#: Sensor noise is drawn for this many control periods at once (at most; the chunk is the
+#: largest divisor of the step count not above it), outside the per-period loop: the same
+#: draws as one ``normal(fold_in(key, k), (6,))`` per period, but one vectorised threefry
+#: pass per chunk instead of two small rolled loops per period.
+NOISE_CHUNK = 50
+#: Physics sub-steps are unrolled up to this count (fusion across sub-steps, and the first
+#: sub-step's contact evaluation is shared with the sensor's); above it they stay a loop.
+MAX_UNROLLED_SUBSTEPS = 8
+
+
+def _chunk_length(n_steps: int, limit: int) -> int:
+    """Largest divisor of n_steps that is at most limit (≥ 1)."""
+    for c in range(min(limit, n_steps), 0, -1):
+        if n_steps % c == 0:
+            return c
+    return 1
+
+
+def _sensor_noise(key, steps):
+    """(C, 6) standard-normal draws of control periods ``steps`` (C,), one key per period."""
+    return jax.vmap(lambda k: jax.random.normal(jax.random.fold_in(key, k), (6,)))(steps)
+
+
 def rollout(params: SimParams, scenario: Scenarios, config: SimConfig) -> SimResult:
     """Simulate one scenario (no batch axis). See :func:`simulate`."""
     ctrl = params.controller
@@ -128,16 +151,17 @@ def rollout(params: SimParams, scenario: Scenarios, config: SimConfig) -> SimRes
         init_metric_state(_tracked_point(params, plant_state.pose), scenario.attractor,
                           scenario.ped_position.shape[0]),
     )
+    sensor = params.plant.sensor
+    noise_scale = jnp.stack([sensor.force_noise, sensor.force_noise, sensor.moment_noise])
+    unroll = config.substeps if config.substeps <= MAX_UNROLLED_SUBSTEPS else 1
 
-    def control_period(carry, k):
+    def control_period(carry, noise):
         plant_state, ctrl_state, est_state, queue, mstate = carry
         contact = planar.contact_forces(params.plant, scenario, plant_state)
-        noise = jax.random.normal(jax.random.fold_in(scenario.key, k), (6,))
+        # The raw reading is only computed if it is used (estimator or record): XLA drops it.
         raw = planar.sensor_reading(params.plant, scenario, plant_state, contact, noise)
         truth = planar.rigid_wrench(params.plant, contact)
-        sensor_noise = noise[jnp.array([0, 1, 5])] * jnp.stack(
-            [params.plant.sensor.force_noise, params.plant.sensor.force_noise,
-             params.plant.sensor.moment_noise])
+        sensor_noise = jnp.stack([noise[0], noise[1], noise[5]]) * noise_scale
         est_state, wrench = estimator.step(est_state, raw, truth, sensor_noise)
         nominal = nominal_command(params.planner, plant_state.pose, scenario.attractor,
                                   scenario.nominal_speed)
@@ -151,7 +175,8 @@ def rollout(params: SimParams, scenario: Scenarios, config: SimConfig) -> SimRes
         def sub(state, _):
             return planar.physics_step(params.plant, scenario, state, applied, dt), None
 
-        new_plant, _ = jax.lax.scan(sub, plant_state, None, length=config.substeps)
+        new_plant, _ = jax.lax.scan(sub, plant_state, None, length=config.substeps,
+                                    unroll=unroll)
         mstate = update_metric_state(
             config.metrics, mstate, time=plant_state.time, dt=dt_control,
             force_limit=ctrl.sliding.force_limit, activation_force=ctrl.sliding.activation_force,
@@ -167,7 +192,15 @@ def rollout(params: SimParams, scenario: Scenarios, config: SimConfig) -> SimRes
         return (new_plant, ctrl_state, est_state, queue, mstate), record
 
     body = jax.checkpoint(control_period) if config.remat else control_period
-    carry, trajectory = jax.lax.scan(body, carry0, jnp.arange(n_steps))
+
+    def noise_chunk(carry, steps):
+        return jax.lax.scan(body, carry, _sensor_noise(scenario.key, steps))
+
+    chunk = _chunk_length(n_steps, NOISE_CHUNK)
+    steps = jnp.arange(n_steps).reshape(n_steps // chunk, chunk)
+    carry, trajectory = jax.lax.scan(noise_chunk, carry0, steps)
+    trajectory = jax.tree_util.tree_map(lambda x: x.reshape((n_steps,) + x.shape[2:]),
+                                        trajectory)
     metrics = finalize_metrics(carry[4], horizon=n_steps * dt_control, dt=dt_control,
                                force_limit=ctrl.sliding.force_limit, attractor=scenario.attractor)
     return SimResult(metrics=metrics, trajectory=trajectory)

@@ -192,18 +192,21 @@ def sliding_ds_velocity(gains: SlidingDSGains, gamma, contact_force, xi_nominal,
 def apply_limits(command, previous, limits: RobotLimits, time_step, mode="exact", temperature=1.0):
     """Qolo's speed and turn-rate ranges, then the acceleration limits relative to `previous`.
 
-    command, previous: (2,) (v, ω) [m/s, rad/s] → (2,) within the limits.
-    In this order both limits hold exactly in both modes: the ranged command lies inside the
-    range, and the rate-limited output lies between it and the previous output (the smooth
-    clip is monotone, zero at zero and never longer than its input), so it stays in range.
+    command, previous: (2,) (v, ω) [m/s, rad/s] → (2,), always inside the ranges.
+    `previous` is first clamped into the ranges (it is there already unless a limit changed
+    or the state was corrupted); the output then lies between the ranged command and that
+    clamped previous (the smooth clip is monotone, zero at zero and never longer than its
+    input), so both limits hold exactly in both modes.
     """
     vw, ww = temperature * SPEED_WIDTH, temperature * TURN_RATE_WIDTH
     dv_max = limits.max_acceleration * time_step
     dw_max = limits.max_angular_acceleration * time_step
+    v_prev = jnp.clip(previous[0], limits.min_speed, limits.max_speed)
+    w_prev = jnp.clip(previous[1], -limits.max_turn_rate, limits.max_turn_rate)
     v = smooth.clip(command[0], limits.min_speed, limits.max_speed, vw, mode)
     w = smooth.clip(command[1], -limits.max_turn_rate, limits.max_turn_rate, ww, mode)
-    v = previous[0] + smooth.clip(v - previous[0], -dv_max, dv_max, vw * 0.1, mode)
-    w = previous[1] + smooth.clip(w - previous[1], -dw_max, dw_max, ww * 0.1, mode)
+    v = v_prev + smooth.clip(v - v_prev, -dv_max, dv_max, vw * 0.1, mode)
+    w = w_prev + smooth.clip(w - w_prev, -dw_max, dw_max, ww * 0.1, mode)
     return jnp.stack([v, w])
 
 

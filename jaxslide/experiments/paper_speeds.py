@@ -18,7 +18,8 @@ import numpy as np
 
 from jaxslide.control.sliding_ds import CONTROLLERS, ControllerParams
 from jaxslide.metrics import METRIC_NAMES
-from jaxslide.model.scenarios import BEHAVIOURS, PEDESTRIAN_TYPES, Scenarios, build_scenarios
+from jaxslide.model.scenarios import (BEHAVIOURS, PEDESTRIAN_BODY, PEDESTRIAN_TYPES, Scenarios,
+                                      build_scenarios)
 from jaxslide.simulate import SimConfig, SimParams, simulate
 
 PAPER_SPEEDS = (0.5, 0.75, 1.0, 1.25)
@@ -126,10 +127,15 @@ def write_results(rows, out_dir: Path) -> Path:
 
 
 def plot_results(results, out_dir: Path, repetitions: int, controllers=("sliding_ds", "freeze"),
-                 force_limit: float = 45.0) -> list[Path]:
-    """Write ``force_vs_time.png`` (bumper force against time from onset, per speed) and
-    ``paths.png`` (robot and pedestrian paths, per speed). Needs recorded trajectories."""
+                 force_limit: float = 45.0,
+                 radius: float = PEDESTRIAN_BODY["adult"]["radius"]) -> list[Path]:
+    """Write ``force_vs_time.png`` (contact force against time from onset, per speed: solid
+    on the sensed bumper arc, dotted on the rigid hull) and ``paths.png`` (robot and
+    pedestrian paths, per speed). Needs recorded trajectories."""
     import matplotlib
+    from matplotlib.patches import Circle
+
+    from jaxslide.model.planar import ARC_HALF_WIDTH
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -145,11 +151,16 @@ def plot_results(results, out_dir: Path, repetitions: int, controllers=("sliding
             tr = results[name].trajectory
             for rep in range(repetitions):
                 i = col * repetitions + rep
-                force = np.asarray(tr.ped_force[i]).sum(-1)
-                t = np.asarray(tr.time[i])
-                onset = results[name].metrics.onset_time[i]
-                ax.plot(t - onset, force, color=colors.get(name, "k"), lw=0.8, alpha=0.8,
-                        label=name if rep == 0 else None)
+                force = np.asarray(tr.ped_force[i])
+                on_bumper = np.abs(np.asarray(tr.contact_angle[i])) < float(ARC_HALF_WIDTH)
+                t = np.asarray(tr.time[i]) - results[name].metrics.onset_time[i]
+                c = colors.get(name, "k")
+                ax.plot(t, np.where(on_bumper, force, 0.0).sum(-1), color=c, lw=0.8,
+                        alpha=0.8, label=name if rep == 0 else None)
+                hull = np.where(on_bumper, 0.0, force).sum(-1)
+                hull[hull <= 0.0] = np.nan  # draw only where the hull is touched
+                ax.plot(t, hull, color=c, lw=0.8, ls=":", alpha=0.8,
+                        label=f"{name} (hull)" if rep == 0 else None)
         ax.axhline(force_limit, color="k", ls="--", lw=0.8, label="F_n")
         ax.axhline(65.0, color="k", ls=":", lw=0.8, label="65 N")
         ax.set_xlim(-0.2, 4.0)
@@ -163,7 +174,7 @@ def plot_results(results, out_dir: Path, repetitions: int, controllers=("sliding
     fig.savefig(force_path, dpi=110)
     plt.close(fig)
 
-    fig, axes = plt.subplots(len(PAPER_SPEEDS), 1, figsize=(9, 2.4 * len(PAPER_SPEEDS)),
+    fig, axes = plt.subplots(len(PAPER_SPEEDS), 1, figsize=(10, 1.9 * len(PAPER_SPEEDS)),
                              sharex=True)
     for row, speed in enumerate(PAPER_SPEEDS):
         ax = axes[row]
@@ -177,8 +188,11 @@ def plot_results(results, out_dir: Path, repetitions: int, controllers=("sliding
                 ped = np.asarray(tr.ped_position[i, :, 0])
                 ax.plot(ped[:, 0], ped[:, 1], color="tab:orange", lw=1.5,
                         label="pedestrian" if rep == 0 and name == controllers[0] else None)
+                if rep == 0 and name == controllers[0]:
+                    ax.add_patch(Circle(ped[0], radius, fill=False, color="tab:orange", lw=0.8))
         ax.plot([4.5], [0.0], "g*", ms=10, label="attractor")
         ax.set_aspect("equal")
+        ax.set_ylim(-0.6, 0.7)
         ax.set_ylabel(f"{speed} m/s\ny [m]")
         if row == 0:
             ax.legend(fontsize=7, ncol=4, loc="upper left")
