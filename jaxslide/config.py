@@ -15,7 +15,6 @@ and the allowed range, before anything is traced.
 from __future__ import annotations
 
 import dataclasses
-import math
 from pathlib import Path
 from typing import Any
 
@@ -23,9 +22,9 @@ from jaxslide.control.smooth import MODES
 from jaxslide.control.sliding_ds import (CONTROLLERS, GAIN_RANGES, SPEED_BOUNDS, ControllerParams,
                                          SlidingDSGains)
 from jaxslide.control.estimator import ESTIMATORS
-from jaxslide.model.scenarios import (ConfigError, ScenarioConfig, load_config,
-                                      scenario_config_from_dict)
+from jaxslide.model.scenarios import ScenarioConfig, load_config, scenario_config_from_dict
 from jaxslide.simulate import SimConfig, SimParams
+from jaxslide.validate import ConfigError, check_choice, check_number, check_unknown
 
 SIMULATION_RANGES = {"horizon": (0.01, 600.0), "substeps": (1, 64), "latency_steps": (0, 100)}
 
@@ -37,32 +36,10 @@ class RunConfig:
     scenarios: ScenarioConfig
 
 
-def _unknown(section: str, table: dict, known) -> None:
-    extra = sorted(set(table) - set(known))
-    if extra:
-        raise ConfigError(f"{section}: unknown field(s) {extra}; known fields: {sorted(known)}")
-
-
-def _number(section, name, value, lo, hi, integer=False):
-    ok_type = isinstance(value, int) if integer else isinstance(value, (int, float))
-    if isinstance(value, bool) or not ok_type or (not integer and not math.isfinite(value)):
-        kind = "an integer" if integer else "a number"
-        raise ConfigError(f"{section}.{name}: expected {kind} in [{lo}, {hi}], got {value!r}")
-    if not lo <= value <= hi:
-        raise ConfigError(f"{section}.{name} = {value} is outside the allowed range [{lo}, {hi}]")
-    return value
-
-
-def _choice(section, name, value, allowed):
-    if value not in allowed:
-        raise ConfigError(f"{section}.{name} = {value!r} is not one of {list(allowed)}")
-    return value
-
-
 def gains_from_dict(table: dict[str, Any], section: str = "controller.gains") -> SlidingDSGains:
     """SlidingDSGains from a table; each gain must lie in its SPEC §4 range."""
-    _unknown(section, table, GAIN_RANGES)
-    values = {k: float(_number(section, k, v, *GAIN_RANGES[k])) for k, v in table.items()}
+    check_unknown(section, table, GAIN_RANGES)
+    values = {k: float(check_number(section, k, v, *GAIN_RANGES[k])) for k, v in table.items()}
     gains = SlidingDSGains(**values)
     if gains.release_force > gains.activation_force:
         raise ConfigError(f"{section}.release_force = {gains.release_force} must not exceed "
@@ -74,17 +51,17 @@ def controller_from_dict(table: dict[str, Any]) -> ControllerParams:
     table = dict(table)
     gains = gains_from_dict(table.pop("gains", {}))
     known = ("kind", "mode", "temperature", "speed_bound", "hysteresis")
-    _unknown("controller", table, known)
+    check_unknown("controller", table, known)
     kwargs: dict[str, Any] = {}
     if "kind" in table:
-        kwargs["kind"] = _choice("controller", "kind", table["kind"], CONTROLLERS)
+        kwargs["kind"] = check_choice("controller", "kind", table["kind"], CONTROLLERS)
     if "mode" in table:
-        kwargs["mode"] = _choice("controller", "mode", table["mode"], MODES)
+        kwargs["mode"] = check_choice("controller", "mode", table["mode"], MODES)
     if "speed_bound" in table:
-        kwargs["speed_bound"] = _choice("controller", "speed_bound", table["speed_bound"],
+        kwargs["speed_bound"] = check_choice("controller", "speed_bound", table["speed_bound"],
                                         SPEED_BOUNDS)
     if "temperature" in table:
-        kwargs["temperature"] = float(_number("controller", "temperature", table["temperature"],
+        kwargs["temperature"] = float(check_number("controller", "temperature", table["temperature"],
                                               1e-4, 100.0))
     if "hysteresis" in table:
         if not isinstance(table["hysteresis"], bool):
@@ -96,22 +73,22 @@ def controller_from_dict(table: dict[str, Any]) -> ControllerParams:
 
 def simulation_from_dict(table: dict[str, Any]) -> SimConfig:
     known = (*SIMULATION_RANGES, "estimator")
-    _unknown("simulation", table, known)
+    check_unknown("simulation", table, known)
     kwargs: dict[str, Any] = {}
     for name, (lo, hi) in SIMULATION_RANGES.items():
         if name in table:
-            kwargs[name] = _number("simulation", name, table[name], lo, hi,
+            kwargs[name] = check_number("simulation", name, table[name], lo, hi,
                                    integer=name != "horizon")
     if "horizon" in kwargs:
         kwargs["horizon"] = float(kwargs["horizon"])
     if "estimator" in table:
-        kwargs["estimator"] = _choice("simulation", "estimator", table["estimator"],
+        kwargs["estimator"] = check_choice("simulation", "estimator", table["estimator"],
                                       sorted(ESTIMATORS))
     return SimConfig(**kwargs)
 
 
 def run_config_from_dict(data: dict[str, Any]) -> RunConfig:
-    _unknown("config", data, ("scenarios", "simulation", "controller"))
+    check_unknown("config", data, ("scenarios", "simulation", "controller"))
     for key in data:
         if not isinstance(data[key], dict):
             raise ConfigError(f"config: [{key}] must be a table, got {data[key]!r}")

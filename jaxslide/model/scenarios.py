@@ -21,6 +21,8 @@ import numpy as np
 from jaxslide.control.geometry import QOLO_BUMPER_OFFSET, QOLO_BUMPER_RADIUS
 from jaxslide.model.params import ISO_SHIN_STIFFNESS
 from jaxslide.pytree import pytree_dataclass
+from jaxslide.validate import (ConfigError, check_choices, check_number, check_range,
+                               check_unknown, check_weights)
 
 PEDESTRIAN_TYPES = ("adult", "child")
 BEHAVIOURS = ("static", "walking", "adversarial")
@@ -92,10 +94,6 @@ class Scenarios:
         return jax.tree_util.tree_map(lambda x: x[index], self)
 
 
-class ConfigError(ValueError):
-    """A config field is missing, of the wrong type or out of its allowed range."""
-
-
 @dataclasses.dataclass(frozen=True)
 class ScenarioConfig:
     """Validated scenario-generator settings (the ``[scenarios]`` table of a config file).
@@ -123,66 +121,28 @@ class ScenarioConfig:
     jitter: float = 0.1
 
     def __post_init__(self):
-        _check_int("count", self.count, 1, 1_000_000)
-        _check_int("seed", self.seed, 0, 2**31 - 1)
-        _check_int("bystanders", self.bystanders, 0, 16)
+        sec = "scenarios"
+        check_number(sec, "count", self.count, 1, 1_000_000, integer=True)
+        check_number(sec, "seed", self.seed, 0, 2**31 - 1, integer=True)
+        check_number(sec, "bystanders", self.bystanders, 0, 16, integer=True)
         if not self.speeds and self.speed_range is None:
             raise ConfigError("scenarios.speeds: give at least one speed, or speed_range")
         for i, s in enumerate(self.speeds):
-            _check_float(f"speeds[{i}]", s, 0.05, 1.5)
+            check_number(sec, f"speeds[{i}]", s, 0.05, 1.5)
         if self.speed_range is not None:
-            _check_range("speed_range", self.speed_range, 0.05, 1.5)
-        _check_range("impact_angle_range", self.impact_angle_range, -math.pi / 2, math.pi / 2)
-        _check_choices("pedestrian_types", self.pedestrian_types, PEDESTRIAN_TYPES)
-        _check_weights("pedestrian_weights", self.pedestrian_weights, len(self.pedestrian_types))
-        _check_choices("behaviours", self.behaviours, BEHAVIOURS)
-        _check_weights("behaviour_weights", self.behaviour_weights, len(self.behaviours))
-        _check_range("walking_speed_range", self.walking_speed_range, 0.0, 2.5)
-        _check_float("adversarial_step_speed", self.adversarial_step_speed, 0.5, 5.0)
-        _check_float("attractor_distance", self.attractor_distance, 1.0, 50.0)
-        _check_float("approach_time", self.approach_time, 0.2, 10.0)
-        _check_range("friction_range", self.friction_range, 0.0, 1.5)
-        _check_float("jitter", self.jitter, 0.0, 0.5)
-
-
-def _check_float(name, value, lo, hi):
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise ConfigError(f"scenarios.{name}: expected a number in [{lo}, {hi}], got {value!r}")
-    if not lo <= value <= hi:
-        raise ConfigError(f"scenarios.{name} = {value} is outside the allowed range [{lo}, {hi}]")
-
-
-def _check_int(name, value, lo, hi):
-    if isinstance(value, bool) or not isinstance(value, int):
-        raise ConfigError(f"scenarios.{name}: expected an integer in [{lo}, {hi}], got {value!r}")
-    if not lo <= value <= hi:
-        raise ConfigError(f"scenarios.{name} = {value} is outside the allowed range [{lo}, {hi}]")
-
-
-def _check_range(name, value, lo, hi):
-    if not isinstance(value, (tuple, list)) or len(value) != 2:
-        raise ConfigError(f"scenarios.{name}: expected [low, high] within [{lo}, {hi}], got {value!r}")
-    _check_float(f"{name}[0]", value[0], lo, hi)
-    _check_float(f"{name}[1]", value[1], lo, hi)
-    if value[0] > value[1]:
-        raise ConfigError(f"scenarios.{name} = {list(value)}: low must not exceed high")
-
-
-def _check_choices(name, values, allowed):
-    if not values:
-        raise ConfigError(f"scenarios.{name}: give at least one of {list(allowed)}")
-    for v in values:
-        if v not in allowed:
-            raise ConfigError(f"scenarios.{name}: {v!r} is not one of {list(allowed)}")
-
-
-def _check_weights(name, weights, n):
-    if len(weights) != n:
-        raise ConfigError(f"scenarios.{name}: expected {n} weights, got {len(weights)}")
-    for i, w in enumerate(weights):
-        _check_float(f"{name}[{i}]", w, 0.0, 1e6)
-    if sum(weights) <= 0:
-        raise ConfigError(f"scenarios.{name}: weights must not all be zero")
+            check_range(sec, "speed_range", self.speed_range, 0.05, 1.5)
+        check_range(sec, "impact_angle_range", self.impact_angle_range, -math.pi / 2, math.pi / 2)
+        check_choices(sec, "pedestrian_types", self.pedestrian_types, PEDESTRIAN_TYPES)
+        check_weights(sec, "pedestrian_weights", self.pedestrian_weights,
+                      len(self.pedestrian_types))
+        check_choices(sec, "behaviours", self.behaviours, BEHAVIOURS)
+        check_weights(sec, "behaviour_weights", self.behaviour_weights, len(self.behaviours))
+        check_range(sec, "walking_speed_range", self.walking_speed_range, 0.0, 2.5)
+        check_number(sec, "adversarial_step_speed", self.adversarial_step_speed, 0.5, 5.0)
+        check_number(sec, "attractor_distance", self.attractor_distance, 1.0, 50.0)
+        check_number(sec, "approach_time", self.approach_time, 0.2, 10.0)
+        check_range(sec, "friction_range", self.friction_range, 0.0, 1.5)
+        check_number(sec, "jitter", self.jitter, 0.0, 0.5)
 
 
 _TUPLE_FIELDS = {f.name for f in dataclasses.fields(ScenarioConfig)
@@ -191,10 +151,7 @@ _TUPLE_FIELDS = {f.name for f in dataclasses.fields(ScenarioConfig)
 
 def scenario_config_from_dict(table: dict[str, Any]) -> ScenarioConfig:
     """Validate a ``[scenarios]`` table; unknown keys are errors (a typo must not pass)."""
-    known = {f.name for f in dataclasses.fields(ScenarioConfig)}
-    unknown = sorted(set(table) - known)
-    if unknown:
-        raise ConfigError(f"scenarios: unknown field(s) {unknown}; known fields: {sorted(known)}")
+    check_unknown("scenarios", table, [f.name for f in dataclasses.fields(ScenarioConfig)])
     values = {k: tuple(v) if k in _TUPLE_FIELDS and isinstance(v, list) else v
               for k, v in table.items()}
     return ScenarioConfig(**values)
