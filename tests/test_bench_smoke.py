@@ -1,0 +1,34 @@
+"""Smoke run of the simulator benchmark: ``benchmarks/bench_sim.py --quick`` writes its JSON."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_bench_sim_quick_writes_the_json(tmp_path):
+    out = tmp_path / "bench.json"
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks" / "bench_sim.py"), "--quick", "--json", str(out)],
+        cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    report = json.loads(out.read_text())
+
+    assert {"platform", "device_kind", "cpu_count"} <= set(report["device"])
+    assert {"python", "jax", "jaxlib", "numpy"} <= set(report["versions"])
+    assert report["config"]["horizon"] == 0.5 and report["config"]["control_steps"] == 100
+    assert {"substeps", "latency"} <= set(report["config"])
+    assert report["peak_memory_source"] in ("device_peak_bytes_in_use", "process_peak_rss")
+    assert [r["batch"] for r in report["results"]] == [1, 64]
+    for row in report["results"]:
+        for key in ("forward_steps_per_s", "grad_steps_per_s", "compile_s", "grad_compile_s",
+                    "peak_memory_mb"):
+            assert isinstance(row[key], float) and row[key] > 0, (row["batch"], key, row[key])
+        assert row["grad_finite"] is True
+    assert report["baseline_steps_per_s"] > 0
+    assert report["speedup_vs_baseline"] > 0
+    assert "batch" in proc.stdout and "baseline" in proc.stdout
