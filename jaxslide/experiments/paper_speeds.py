@@ -9,6 +9,7 @@ and draws new sensor noise.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -16,7 +17,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from jaxslide.control.sliding_ds import CONTROLLERS, ControllerParams
+from jaxslide.control.sliding_ds import CONTROLLERS
 from jaxslide.metrics import METRIC_NAMES
 from jaxslide.model.scenarios import (BEHAVIOURS, PEDESTRIAN_BODY, PEDESTRIAN_TYPES, Scenarios,
                                       build_scenarios)
@@ -68,16 +69,12 @@ def run_paper_speeds(repetitions: int = 5, seed: int = 0, controllers=CONTROLLER
     params = params or SimParams()
     config = config or SimConfig(horizon=10.0)
     if record:
-        config = SimConfig(**{**config.__dict__, "record": True})
+        config = dataclasses.replace(config, record=True)
     scenarios = paper_speed_scenarios(repetitions, seed)
     speeds = np.repeat(np.asarray(PAPER_SPEEDS), repetitions)
     rows, results = [], {}
     for name in controllers:
-        ctrl = params.controller
-        p = params.replace(controller=ControllerParams(
-            sliding=ctrl.sliding, admittance=ctrl.admittance, limits=ctrl.limits,
-            geometry=ctrl.geometry, temperature=ctrl.temperature, kind=name, mode=ctrl.mode,
-            speed_bound=ctrl.speed_bound, hysteresis=ctrl.hysteresis, time_step=ctrl.time_step))
+        p = params.replace(controller=params.controller.replace(kind=name))
         result = jax.device_get(simulate(p, scenarios, config))
         results[name] = result
         m = result.metrics
