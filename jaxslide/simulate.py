@@ -9,10 +9,9 @@ run the controller, push the command through the latency queue, and integrate th
 
 Performance notes (measured on a 2-core CPU; see ``benchmarks/bench_sim.py``): on the CPU
 backend the batch is simulated in sequential sub-batches small enough that XLA keeps every
-reduction in its own loop fusions (see :data:`CPU_MAX_REDUCE_ELEMENTS`); the sensor noise is
-drawn with an unrolled threefry that reproduces ``jax.random.normal`` bit for bit, one period
-ahead, instead of two small rolled loops per period; and without ``config.remat`` the physics
-sub-steps are unrolled. None of this changes the model or the noise: the results are those
+reduction in its own loop fusions (see :data:`CPU_MAX_REDUCE_ELEMENTS`); the sensor noise of
+the whole horizon is drawn with ``jax.random`` before the loop; and without ``config.remat``
+the physics sub-steps are unrolled. None of this changes the model: the results are those
 of a plain ``vmap`` over the batch up to float rounding (XLA:CPU rounding already depends on
 the batch size; with sub-steps rolled, i.e. with remat, the results equal a plain ``vmap`` at
 the sub-batch size bit for bit in our checks).
@@ -126,10 +125,6 @@ def _tracked_point(params: SimParams, pose):
 MAX_UNROLLED_SUBSTEPS = 8
 
 
-#: Sensor noise of every control period is drawn before the loop, in one vectorised
-#: ``jax.random.normal(scenario.key, (T, 6))`` call per scenario (T × 6 floats, e.g. 48 kB
-#: for a 10 s horizon), and fed to the scan as its input: one threefry pass per scenario
-#: instead of a small rolled threefry loop inside every period.
 def rollout(params: SimParams, scenario: Scenarios, config: SimConfig) -> SimResult:
     """Simulate one scenario (no batch axis). See :func:`simulate`."""
     ctrl = params.controller
@@ -190,6 +185,8 @@ def rollout(params: SimParams, scenario: Scenarios, config: SimConfig) -> SimRes
         return (new_plant, ctrl_state, est_state, queue, mstate), record
 
     body = jax.checkpoint(control_period) if config.remat else control_period
+    # The sensor noise of every period, drawn in one vectorised call (T × 6 floats, 48 kB for
+    # 10 s) and fed to the scan: one threefry pass instead of a small rolled loop per period.
     noise = jax.random.normal(scenario.key, (n_steps, 6), dtype=jnp.result_type(float))
     carry, trajectory = jax.lax.scan(body, carry0, noise)
     metrics = finalize_metrics(carry[-1], horizon=n_steps * dt_control, dt=dt_control,
@@ -202,7 +199,7 @@ def rollout(params: SimParams, scenario: Scenarios, config: SimConfig) -> SimRes
 #: hands larger reductions to YNNPACK, which is ~3x slower than XLA's own loop fusions for
 #: the size-2 and size-3 reductions of the per-scenario physics (|d|, v·n over the (P, 2)
 #: pedestrian arrays, the (P, 3) wrench sums). Measured with jaxlib 0.10: at batch 4096 the
-#: forward runs at 0.5e6 scenario-steps/s as one batch and at 1.9e6 in three sub-batches.
+#: forward ran at 0.5e6 scenario-steps/s as one batch and at 1.5–2e6 in three sub-batches.
 #: Other backends simulate the whole batch at once.
 CPU_MAX_REDUCE_ELEMENTS = 4096
 

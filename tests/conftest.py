@@ -16,7 +16,7 @@ def head_on_scenarios(speeds, angle=np.pi / 6, approach_time=0.3, behaviour="sta
         speed=speeds, angle=np.broadcast_to(angle, (n,)).astype(float),
         behaviour=np.full(n, BEHAVIOURS.index(behaviour)),
         ped_types=np.full((n, 1), PEDESTRIAN_TYPES.index(ped_type)),
-        walk_velocity=np.tile([[-0.5, 0.0]], (n, 1)), step_side=np.ones(n),
+        walk_velocity=np.tile([[-0.5, 0.0]], (n, 1)),
         jitter=np.zeros((n, 1)), friction=np.full(n, 0.3), offset=rng.normal(size=(n, 6)),
         keys=rng.integers(0, 2**32, (n, 2), dtype=np.uint32), approach_time=approach_time)
 

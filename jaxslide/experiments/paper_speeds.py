@@ -25,6 +25,8 @@ from jaxslide.simulate import SimConfig, SimParams, simulate
 
 PAPER_SPEEDS = (0.5, 0.75, 1.0, 1.25)
 PAPER_IMPACT_ANGLE = math.pi / 6
+#: The linear DS's attractor, straight ahead of the start [m].
+PAPER_ATTRACTOR_DISTANCE = 4.5
 
 #: Table II of the paper: mean ± std contact force during sliding, per speed [N].
 PAPER_TABLE_II = {0.5: (42.74, 6.18), 0.75: (48.04, 9.01), 1.0: (52.51, 9.07), 1.25: (51.64, 15.37)}
@@ -52,10 +54,11 @@ def paper_speed_scenarios(repetitions: int = 5, seed: int = 0,
     return build_scenarios(
         speed=speed, angle=angle, behaviour=np.full(n, BEHAVIOURS.index("static")),
         ped_types=np.full((n, 1), PEDESTRIAN_TYPES.index("adult")),
-        walk_velocity=np.zeros((n, 2)), step_side=np.ones(n),
+        walk_velocity=np.zeros((n, 2)),
         jitter=STANCE_JITTER * rng.uniform(-1, 1, (n, 1)),
         friction=rng.uniform(*FRICTION_RANGE, n), offset=rng.normal(size=(n, 6)),
-        keys=rng.integers(0, 2**32, (n, 2), dtype=np.uint32), attractor_distance=4.5)
+        keys=rng.integers(0, 2**32, (n, 2), dtype=np.uint32),
+        attractor_distance=PAPER_ATTRACTOR_DISTANCE)
 
 
 def run_paper_speeds(repetitions: int = 5, seed: int = 0, controllers=CONTROLLERS,
@@ -187,7 +190,7 @@ def plot_results(results, out_dir: Path, repetitions: int, controllers=("sliding
                         label="pedestrian" if rep == 0 and name == controllers[0] else None)
                 if rep == 0 and name == controllers[0]:
                     ax.add_patch(Circle(ped[0], radius, fill=False, color="tab:orange", lw=0.8))
-        ax.plot([4.5], [0.0], "g*", ms=10, label="attractor")
+        ax.plot([PAPER_ATTRACTOR_DISTANCE], [0.0], "g*", ms=10, label="attractor")
         ax.set_aspect("equal")
         ax.set_ylim(-0.6, 0.7)
         ax.set_ylabel(f"{speed} m/s\ny [m]")

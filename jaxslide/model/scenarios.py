@@ -60,7 +60,8 @@ class Scenarios:
     ped_step: (N, P, 2) adversarial step displacement [m] (0: no step)
     ped_step_time, ped_step_duration: (N, P) start and duration of the step [s]
     ped_type: (N, P) int index into PEDESTRIAN_TYPES;  behaviour: (N,) index into BEHAVIOURS
-    friction: (N,) Coulomb μ at the bumper;  sensor_offset: (N, 6) F/T offset [N, N·m]
+    friction: (N,) Coulomb μ at the bumper
+    sensor_offset: (N, 6) F/T offset in units of the sensor's ``offset_scale`` [-]
     key: (N, 2) uint32 noise key
     """
 
@@ -197,7 +198,9 @@ def generate_scenarios(config: ScenarioConfig) -> Scenarios:
                            p=w / w.sum())
     walk_speed = rng.uniform(*config.walking_speed_range, size=n)
     walk_heading = math.pi + rng.uniform(-0.5, 0.5, size=n)  # towards the robot
-    side = rng.choice([-1.0, 1.0], size=n)
+    # An adversarial step comes from the side of the impact angle; this draw is no longer
+    # used but stays so that a seed keeps giving the same scenarios.
+    rng.choice([-1.0, 1.0], size=n)
     jitter = config.jitter * rng.uniform(-1.0, 1.0, size=(n, p))
     friction = rng.uniform(*config.friction_range, size=n)
     offset = rng.normal(size=(n, 6))
@@ -206,14 +209,14 @@ def generate_scenarios(config: ScenarioConfig) -> Scenarios:
     return build_scenarios(
         speed=speed, angle=angle, behaviour=behaviour, ped_types=ped_types,
         walk_velocity=walk_speed[:, None] * np.stack([np.cos(walk_heading), np.sin(walk_heading)], -1),
-        step_side=side, jitter=jitter, friction=friction, offset=offset, keys=keys,
+        jitter=jitter, friction=friction, offset=offset, keys=keys,
         bystander=bystander, attractor_distance=config.attractor_distance,
         approach_time=config.approach_time, step_speed=config.adversarial_step_speed)
 
 
-def build_scenarios(*, speed, angle, behaviour, ped_types, walk_velocity, step_side, jitter,
-                    friction, offset, keys, bystander=None, attractor_distance=4.5,
-                    approach_time=1.0, step_speed=2.0, offset_scale=1.0) -> Scenarios:
+def build_scenarios(*, speed, angle, behaviour, ped_types, walk_velocity, jitter, friction,
+                    offset, keys, bystander=None, attractor_distance=4.5, approach_time=1.0,
+                    step_speed=2.0) -> Scenarios:
     """Place robot and pedestrians so that pedestrian 0 meets the bumper at ``angle``.
 
     The robot starts at the origin heading +x at ``speed``; contact is due after
@@ -269,5 +272,5 @@ def build_scenarios(*, speed, angle, behaviour, ped_types, walk_velocity, step_s
         ped_step=as32(step), ped_step_time=as32(step_time),
         ped_step_duration=as32(step_duration),
         ped_type=jnp.asarray(ped_types, jnp.int32), behaviour=jnp.asarray(behaviour, jnp.int32),
-        friction=as32(friction), sensor_offset=as32(offset * offset_scale),
+        friction=as32(friction), sensor_offset=as32(offset),
         key=jnp.asarray(keys, jnp.uint32))
