@@ -2,6 +2,8 @@
 
     jaxslide experiment paper-speeds --out DIR   Experiment A (SPEC §9) with all controllers
     jaxslide simulate --config FILE --out DIR    a batch of scenarios from a config file
+    jaxslide estimator generate|train|evaluate|predict|import-tflite ...
+                                                 the learned contact estimator (SPEC §8)
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from jaxslide.control.estimator import ESTIMATORS
 from jaxslide.control.sliding_ds import CONTROLLERS
 
 
@@ -22,19 +25,43 @@ def _experiment_paper_speeds(args) -> int:
 
     config = SimConfig(horizon=args.horizon, substeps=args.substeps,
                        latency_steps=args.latency_steps, record=not args.no_plots)
+    estimators = {name: _estimator_weights(name, args.estimator_weights, args.svr)
+                  for name in dict.fromkeys(args.estimators)}
     rows, results = exp.run_paper_speeds(repetitions=args.repetitions, seed=args.seed,
-                                         controllers=tuple(args.controllers), config=config)
+                                         controllers=tuple(args.controllers), config=config,
+                                         estimators=estimators)
     print("Experiment A: contact control at several speeds (SPEC §9), "
           f"{args.repetitions} repetitions per speed, seed {args.seed}")
     print(exp.format_table(rows))
     out = Path(args.out)
     print(f"\nwrote {exp.write_results(rows, out)}")
     if not args.no_plots:
-        shown = tuple(c for c in ("sliding_ds", "freeze") if c in args.controllers)
-        for p in exp.plot_results(results, out, args.repetitions, controllers=shown
-                                  or tuple(args.controllers[:1])):
+        first = next(iter(estimators))
+        shown = [exp.result_label(c, first) for c in ("sliding_ds", "freeze")
+                 if c in args.controllers]
+        shown += [exp.result_label("sliding_ds", e) for e in list(estimators)[1:]
+                  if "sliding_ds" in args.controllers]
+        shown = shown or [exp.result_label(args.controllers[0], first)]
+        for p in exp.plot_results(results, out, args.repetitions, controllers=tuple(shown)):
             print(f"wrote {p}")
     return 0
+
+
+def _estimator_weights(name, lstm_file, svr_prefix):
+    """SimParams.estimator for estimator ``name`` from the command-line files."""
+    if name == "lstm":
+        if lstm_file is None:
+            raise ValueError("--estimators lstm needs --estimator-weights FILE (from "
+                             "'jaxslide estimator train' or 'import-tflite')")
+        from jaxslide.estimation.lstm import load_weights
+        return load_weights(lstm_file)
+    if name == "svr":
+        if svr_prefix is None:
+            raise ValueError("--estimators svr needs --svr PREFIX (e.g. DIR/svr from "
+                             "'jaxslide estimator train')")
+        from jaxslide.estimation.svr import load_svr
+        return load_svr(svr_prefix)
+    return None
 
 
 def _summarise(metrics, scenarios) -> list[dict]:
@@ -86,6 +113,137 @@ def _simulate(args) -> int:
     return 0
 
 
+def _estimator_generate(args) -> int:
+    from jaxslide.estimation import calibration
+
+    config = calibration.load_calibration_config(args.config)
+    splits = calibration.generate_calibration(config)
+    calibration.write_calibration(Path(args.out), splits, config)
+    for name, data in splits.items():
+        print(f"{name:<14} {data.measured.shape[0]:>9} samples  {len(data.profile):>5} sequences")
+    print(f"wrote {args.out}")
+    return 0
+
+
+def _estimator_train(args) -> int:
+    from jaxslide.estimation import train
+
+    config = train.load_train_config(args.config)
+    summary = train.train(config, args.out, resume=args.resume, progress=not args.no_progress)
+    for name, n in summary["samples"].items():
+        print(f"{name:<14} {n:>9} samples")
+    print(f"LSTM: {summary['epochs']} epochs in {summary['lstm_seconds']:.1f} s, best "
+          f"validation loss {summary['best_validation_loss']:.5f}")
+    if "svr_seconds" in summary:
+        print(f"SVR baseline: fitted in {summary['svr_seconds']:.1f} s")
+    print(f"wrote {Path(args.out) / 'lstm.npz'}")
+    return 0
+
+
+def _estimator_evaluate(args) -> int:
+    from jaxslide.estimation import dataset, evaluate
+
+    splits = {}
+    if args.data:
+        splits.update(dataset.load_splits(args.data))
+    for path in args.matlab or ():
+        splits[f"matlab:{Path(path).stem}"] = dataset.load_matlab(path)
+    if not splits:
+        raise ValueError("give --data DIR and/or --matlab FILE to evaluate on")
+    lstm_weights = svr_model = None
+    if args.weights:
+        from jaxslide.estimation.lstm import load_weights
+        lstm_weights = load_weights(args.weights)
+    if args.svr:
+        from jaxslide.estimation.svr import load_svr
+        svr_model = load_svr(args.svr)
+    rows = evaluate.evaluate(splits, evaluate.model_functions(lstm_weights, svr_model),
+                             timing=not args.no_timing)
+    print("Table I layout: estimation error (estimate - applied), mean ± std")
+    print(evaluate.format_table(rows))
+    if args.json:
+        evaluate.write_json(args.json, rows)
+        print(f"wrote {args.json}")
+    return 0
+
+
+def _estimator_predict(args) -> int:
+    from jaxslide.estimation import predict
+    from jaxslide.estimation.lstm import load_weights
+
+    weights = load_weights(args.weights)
+    log = predict.read_log(args.input)
+    estimates = predict.predict_log(weights, log)
+    predict.write_estimates(args.out, estimates)
+    print(f"{log.shape[0]} samples -> wrote {args.out}")
+    return 0
+
+
+def _estimator_import_tflite(args) -> int:
+    from jaxslide.estimation import tflite_import
+
+    tflite_import.import_tflite_to_file(args.path, args.out)
+    print(f"wrote {args.out}")
+    return 0
+
+
+def _add_estimator_parser(sub):
+    est = sub.add_parser("estimator", help="the learned contact estimator (SPEC §8)")
+    est_sub = est.add_subparsers(dest="estimator_command", required=True)
+
+    gen = est_sub.add_parser(
+        "generate", help="generate calibration data from the simulated bumper",
+        description="The paper's calibration procedure on the simulated bumper: writes "
+                    "DIR/train.npz, validation.npz, test_<profile>.npz and metadata.json.")
+    gen.add_argument("--config", default="configs/calibration.toml",
+                     help="calibration config (default configs/calibration.toml)")
+    gen.add_argument("--out", required=True, help="output directory")
+    gen.set_defaults(func=_estimator_generate)
+
+    tr = est_sub.add_parser(
+        "train", help="train the LSTM (and the SVR baseline)",
+        description="Train the paper's LSTM with optax (Huber loss) and fit the SVR "
+                    "baseline; writes DIR/lstm.npz, DIR/svr_*.npz, history and checkpoint.")
+    tr.add_argument("--config", default="configs/estimator.toml",
+                    help="training config (default configs/estimator.toml)")
+    tr.add_argument("--out", required=True, help="output directory")
+    tr.add_argument("--resume", action="store_true",
+                    help="continue from DIR/checkpoint.npz (same config)")
+    tr.add_argument("--no-progress", action="store_true", help="no progress bar")
+    tr.set_defaults(func=_estimator_train)
+
+    ev = est_sub.add_parser(
+        "evaluate", help="the paper's Table I: error mean ± std per axis and split",
+        description="Evaluate the raw sensor, the SVR and the LSTM on calibration data; "
+                    "prints the Table I layout and writes it as JSON rows.")
+    ev.add_argument("--data", help="calibration data directory (train.npz, test_*.npz, ...)")
+    ev.add_argument("--matlab", nargs="+", metavar="FILE",
+                    help="also evaluate on the paper's MATLAB calibration files")
+    ev.add_argument("--weights", help="LSTM weights file")
+    ev.add_argument("--svr", metavar="PREFIX", help="SVR models PREFIX_{Fx,Fy,Tz}.npz")
+    ev.add_argument("--json", metavar="FILE", help="write the rows as JSON")
+    ev.add_argument("--no-timing", action="store_true", help="skip the per-sample timing")
+    ev.set_defaults(func=_estimator_evaluate)
+
+    pr = est_sub.add_parser(
+        "predict", help="estimate (Fx, Fy, Mz) for a recorded raw sensor log",
+        description="Read an N x 6 raw F/T log (.npy or CSV, offset removed, 200 Hz) and "
+                    "write N x 3 estimates (.npy or CSV), with the robot's 6-sample windows "
+                    "(zeros before the log starts).")
+    pr.add_argument("--weights", required=True, help="LSTM weights file")
+    pr.add_argument("--input", required=True, help="raw sensor log (.npy or .csv)")
+    pr.add_argument("--out", required=True, help="output file (.npy or .csv)")
+    pr.set_defaults(func=_estimator_predict)
+
+    im = est_sub.add_parser(
+        "import-tflite", help="import the paper's published TFLite model",
+        description="Read the published qolo_bumper_lstm.tflite (no TensorFlow needed) and "
+                    "write its weights in jaxslide's format.")
+    im.add_argument("path", help="the .tflite file")
+    im.add_argument("--out", required=True, help="output weights file (.npz)")
+    im.set_defaults(func=_estimator_import_tflite)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="jaxslide",
@@ -112,6 +270,14 @@ def build_parser() -> argparse.ArgumentParser:
     ps.add_argument("--latency-steps", type=int, default=3,
                     help="command latency in control periods (default 3)")
     ps.add_argument("--no-plots", action="store_true", help="skip recording and the PNG plots")
+    ps.add_argument("--estimators", nargs="+", default=["ideal"], choices=list(ESTIMATORS),
+                    help="contact estimators between sensor and controller, each run with "
+                         "every controller (default: ideal)")
+    ps.add_argument("--estimator-weights", metavar="FILE",
+                    help="LSTM weights for --estimators lstm (jaxslide estimator train or "
+                         "import-tflite)")
+    ps.add_argument("--svr", metavar="PREFIX",
+                    help="SVR models PREFIX_{Fx,Fy,Tz}.npz for --estimators svr")
     ps.set_defaults(func=_experiment_paper_speeds)
 
     sim = sub.add_parser("simulate", help="simulate a batch of scenarios from a config file",
@@ -123,6 +289,7 @@ def build_parser() -> argparse.ArgumentParser:
                      help="run config (default configs/default.toml)")
     sim.add_argument("--out", required=True, help="output directory for metrics.json")
     sim.set_defaults(func=_simulate)
+    _add_estimator_parser(sub)
     return parser
 
 
@@ -135,7 +302,7 @@ def main(argv=None) -> int:
 
     try:
         return args.func(args)
-    except (ConfigError, ValueError) as e:
+    except (ConfigError, ValueError, FileNotFoundError) as e:
         print(f"jaxslide: error: {e}", file=sys.stderr)
         return 2
 

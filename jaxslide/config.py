@@ -4,7 +4,8 @@ A run config has up to three tables; every field is optional and defaults to the
 below (``configs/default.toml`` spells them all out)::
 
     [scenarios]     # ScenarioConfig: how many collision scenarios, which conditions
-    [simulation]    # SimConfig: horizon [s], substeps, latency_steps, estimator
+    [simulation]    # SimConfig: horizon [s], substeps, latency_steps, estimator, and the
+                    # estimator's files: estimator_weights (lstm) or svr (prefix)
     [controller]    # kind, mode, temperature, speed_bound, hysteresis
     [controller.gains]   # SlidingDSGains, each within GAIN_RANGES (SPEC §4)
 
@@ -72,6 +73,7 @@ def controller_from_dict(table: dict[str, Any]) -> ControllerParams:
 
 
 def simulation_from_dict(table: dict[str, Any]) -> SimConfig:
+    table = {k: v for k, v in table.items() if k not in ESTIMATOR_FILES}
     known = (*SIMULATION_RANGES, "estimator")
     check_unknown("simulation", table, known)
     kwargs: dict[str, Any] = {}
@@ -87,14 +89,51 @@ def simulation_from_dict(table: dict[str, Any]) -> SimConfig:
     return SimConfig(**kwargs)
 
 
-def run_config_from_dict(data: dict[str, Any]) -> RunConfig:
+#: [simulation] fields naming the learned estimator's files, per estimator; relative paths
+#: are taken from the config file's folder.
+ESTIMATOR_FILES = {"estimator_weights": "lstm", "svr": "svr"}
+
+
+def estimator_weights_from_dict(table: dict[str, Any], estimator: str, base: Path):
+    """SimParams.estimator for ``estimator`` from the [simulation] table's file fields."""
+    for field, owner in ESTIMATOR_FILES.items():
+        if field in table and owner != estimator:
+            raise ConfigError(f"simulation.{field} is only used with estimator = {owner!r} "
+                              f"(estimator is {estimator!r})")
+        if field in table and not isinstance(table[field], str):
+            raise ConfigError(f"simulation.{field}: expected a path, got {table[field]!r}")
+    try:
+        if estimator == "lstm":
+            from jaxslide.estimation.lstm import load_weights
+            if "estimator_weights" not in table:
+                raise ConfigError("simulation.estimator = 'lstm' needs estimator_weights = "
+                                  "\"FILE\" (from jaxslide estimator train or import-tflite)")
+            return load_weights(base / table["estimator_weights"])
+        if estimator == "svr":
+            from jaxslide.estimation.svr import load_svr
+            if "svr" not in table:
+                raise ConfigError("simulation.estimator = 'svr' needs svr = \"PREFIX\" "
+                                  "(PREFIX_Fx.npz, PREFIX_Fy.npz, PREFIX_Tz.npz)")
+            return load_svr(base / table["svr"])
+    except (ValueError, FileNotFoundError) as e:
+        if isinstance(e, ConfigError):
+            raise
+        raise ConfigError(f"simulation: {e}") from None
+    return None
+
+
+def run_config_from_dict(data: dict[str, Any], base: str | Path = ".") -> RunConfig:
+    """base: folder that relative file paths in the config are taken from."""
     check_unknown("config", data, ("scenarios", "simulation", "controller"))
     for key in data:
         if not isinstance(data[key], dict):
             raise ConfigError(f"config: [{key}] must be a table, got {data[key]!r}")
+    sim = simulation_from_dict(data.get("simulation", {}))
+    weights = estimator_weights_from_dict(data.get("simulation", {}), sim.estimator, Path(base))
     return RunConfig(
-        params=SimParams(controller=controller_from_dict(data.get("controller", {}))),
-        sim=simulation_from_dict(data.get("simulation", {})),
+        params=SimParams(controller=controller_from_dict(data.get("controller", {})),
+                         estimator=weights),
+        sim=sim,
         scenarios=scenario_config_from_dict(data.get("scenarios", {})),
     )
 
@@ -102,6 +141,6 @@ def run_config_from_dict(data: dict[str, Any]) -> RunConfig:
 def load_run_config(path: str | Path) -> RunConfig:
     """Read and validate a run config file; errors name the file and the field."""
     try:
-        return run_config_from_dict(load_config(path))
+        return run_config_from_dict(load_config(path), base=Path(path).parent)
     except ConfigError as e:
         raise ConfigError(f"{path}: {e}") from None

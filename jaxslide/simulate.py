@@ -25,7 +25,7 @@ import functools
 import jax
 import jax.numpy as jnp
 
-from jaxslide.control.estimator import get_estimator
+from jaxslide.control.estimator import check_estimator_weights, get_estimator
 from jaxslide.control.planner import LinearDS, nominal_command
 from jaxslide.control.sliding_ds import ControllerParams, controller_step, init_controller_state
 from jaxslide.metrics import (MetricConfig, Metrics, finalize_metrics, init_metric_state,
@@ -40,11 +40,14 @@ BACKENDS = ("planar",)
 
 @pytree_dataclass
 class SimParams:
-    """Everything that may be tuned or perturbed: controller gains, plant, planner."""
+    """Everything that may be tuned or perturbed: controller gains, plant, planner, and the
+    learned estimator's weights (None for the ``ideal`` and ``raw`` estimators; see
+    :mod:`jaxslide.control.estimator`)."""
 
     controller: ControllerParams = ControllerParams()
     plant: PlantParams = PlantParams()
     planner: LinearDS = LinearDS()
+    estimator: object = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -90,7 +93,7 @@ class Trajectory:
     time: (T,) [s];  pose: (T, 3);  velocity: (T, 2) (v, ω);  command: (T, 2) controller
     output;  nominal: (T, 2) planner command;  ped_position: (T, P, 2)
     ped_force: (T, P) normal contact force [N];  contact_angle: (T, P) true γ [rad]
-    raw_wrench: (T, 6) F/T reading;  estimated_wrench: (T, 3) estimator output;
+    raw_wrench: (T, 6) F/T reading (offset included);  estimated_wrench: (T, 3) estimator output;
     true_wrench: (T, 3) rigid-bumper wrench;  active: (T,) controller activation
     """
 
@@ -140,7 +143,7 @@ def rollout(params: SimParams, scenario: Scenarios, config: SimConfig) -> SimRes
     carry0 = (
         plant_state,
         init_controller_state(nominal0),
-        estimator.init(),
+        estimator.init(params.estimator),
         # The latency queue as a tuple of (2,) commands: shifting it moves no data.
         (nominal0,) * config.latency_steps,
         init_metric_state(_tracked_point(params, plant_state.pose), scenario.attractor,
@@ -156,7 +159,11 @@ def rollout(params: SimParams, scenario: Scenarios, config: SimConfig) -> SimRes
         sensor_noise = jnp.stack([noise[0], noise[1], noise[5]]) * jnp.stack(
             [params.plant.sensor.force_noise, params.plant.sensor.force_noise,
              params.plant.sensor.moment_noise])
-        est_state, wrench = estimator.step(est_state, raw, truth, sensor_noise)
+        # The runtime removes the sensor offset at start-up (averaging while out of contact);
+        # its residual, noise / sqrt(samples), is neglected here.
+        calibrated = raw - params.plant.sensor.offset_scale * scenario.sensor_offset
+        est_state, wrench = estimator.step(params.estimator, est_state, calibrated, truth,
+                                           sensor_noise)
         nominal = nominal_command(params.planner, plant_state.pose, scenario.attractor,
                                   scenario.nominal_speed)
         ctrl_state, command = controller_step(ctrl, ctrl_state, wrench, nominal)
@@ -223,6 +230,7 @@ def simulate(params: SimParams, scenarios: Scenarios, config: SimConfig = SimCon
     Returns :class:`SimResult` whose metrics have shape (N,) and, with ``config.record``,
     trajectories of shape (N, T, ...).
     """
+    check_estimator_weights(config.estimator, params.estimator)
     run = jax.vmap(rollout, in_axes=(None, 0, None))
     n = scenarios.nominal_speed.shape[0]
     size = _sub_batch_size(n, scenarios.ped_position.shape[1])

@@ -32,3 +32,24 @@ def test_bench_sim_quick_writes_the_json(tmp_path):
     assert report["baseline_steps_per_s"] > 0
     assert report["speedup_vs_baseline"] > 0
     assert "batch" in proc.stdout and "baseline" in proc.stdout
+
+
+def test_bench_estimator_quick_writes_the_json(tmp_path):
+    out = tmp_path / "bench_estimator.json"
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks" / "bench_estimator.py"), "--quick", "--json",
+         str(out)], cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    report = json.loads(out.read_text())
+    assert {"platform", "device_kind", "cpu_count"} <= set(report["device"])
+    assert {"jax", "flax"} <= set(report["versions"])
+    names = {r["name"] for r in report["results"]}
+    assert {"lstm_jax_batched", "lstm_jax_single", "lstm_numpy_runtime"} <= names
+    for row in report["results"]:
+        assert row["us_per_sample"] > 0 and row["samples_per_s"] > 0, row
+    assert [r["name"] for r in report["loop"]] == ["loop_ideal", "loop_lstm"]
+    assert all(r["steps_per_s"] > 0 for r in report["loop"])
+    if "lstm_litert" in names:  # the published model and LiteRT are present
+        assert report["baseline"]["name"] == "lstm_litert"
+        assert all("speedup_vs_litert_per_sample" in r for r in report["results"])

@@ -1,15 +1,23 @@
 """Contact estimators between the F/T sensor and the controller (SPEC §8).
 
-An estimator is a pair of pure functions in the Optax style: ``init() -> state`` and
-``step(state, raw, truth) -> (state, wrench)``, where ``raw`` is the (6,) sensor reading
-and ``truth`` the (3,) wrench a rigid bumper would transmit. The output is the (3,)
-estimate (F_xS, F_yS, M_zS) the controller uses. Estimators are chosen by name.
+An estimator is a pair of pure functions in the Optax style, chosen by name:
+``init(weights) -> state`` and ``step(weights, state, raw, truth, noise) -> (state, wrench)``.
+``raw`` is the (6,) sensor reading (F_x, F_y, F_z, M_x, M_y, M_z) with its offset removed (as
+the runtime's start-up calibration does), ``truth`` the (3,) wrench a rigid bumper would
+transmit and ``noise`` the sensor's (3,) white noise on (F_x, F_y, M_z) for this sample. The
+output is the (3,) estimate (F_xS, F_yS, M_zS) the controller uses. ``weights`` is
+``SimParams.estimator``: a pytree of leaves, so gradients reach the learned weights.
 
-- ``ideal``: the true contact wrench through the rigid-bumper model, plus the sensor's
-  white noise (no estimator removes that). This is what a perfect learned estimator gives.
-
-The learned estimators (the paper's LSTM over a 6-sample window, and the SVR) plug in here
-with their window as the state.
+- ``ideal``: the true contact wrench through the rigid-bumper model plus the sensor's white
+  noise (no estimator removes that): what a perfect learned estimator gives. No weights.
+- ``raw``: the sensor's own (F_x, F_y, M_z), uncorrected: what the controller sees without a
+  learned estimator (the bypass and the lag of SPEC §6 included). No weights.
+- ``lstm``: the paper's LSTM over the last 6 samples (:mod:`jaxslide.estimation.lstm`); the
+  state is the (6, 6) window, zeros before the first sample as on the robot. Weights:
+  :class:`~jaxslide.estimation.lstm.LSTMWeights` (trained or imported from the published
+  TFLite model).
+- ``svr``: the three ν-SVRs on the current sample (:mod:`jaxslide.estimation.svr`). Weights:
+  :class:`~jaxslide.estimation.svr.SVREstimator`.
 """
 
 from __future__ import annotations
@@ -20,23 +28,72 @@ import jax.numpy as jnp
 
 
 class Estimator(NamedTuple):
-    init: Callable[[], object]
-    step: Callable[[object, jnp.ndarray, jnp.ndarray, jnp.ndarray], tuple]
+    init: Callable[[object], object]
+    step: Callable[[object, object, jnp.ndarray, jnp.ndarray, jnp.ndarray], tuple]
+    #: The type ``SimParams.estimator`` must have (None: the estimator takes no weights).
+    weights_type: Callable[[], type] | None = None
 
 
-def _ideal_init():
+def _no_state(weights):
     return ()
 
 
-def _ideal_step(state, raw, truth, noise):
-    """noise: (3,) the sensor's white noise on (F_x, F_y, M_z) for this sample."""
+def _ideal_step(weights, state, raw, truth, noise):
     return state, truth + noise
 
 
-ESTIMATORS = {"ideal": Estimator(_ideal_init, _ideal_step)}
+def _raw_step(weights, state, raw, truth, noise):
+    return state, jnp.stack([raw[0], raw[1], raw[5]])
+
+
+def _lstm_init(weights):
+    from jaxslide.estimation import lstm
+    return lstm.empty_window(jnp.result_type(float))
+
+
+def _lstm_step(weights, window, raw, truth, noise):
+    from jaxslide.estimation import lstm
+    window, estimate = lstm.lstm_step(weights, window, raw)
+    return window, estimate.astype(raw.dtype)
+
+
+def _svr_step(weights, state, raw, truth, noise):
+    from jaxslide.estimation import svr
+    return state, svr.predict(weights, raw).astype(raw.dtype)
+
+
+def _lstm_type():
+    from jaxslide.estimation.lstm import LSTMWeights
+    return LSTMWeights
+
+
+def _svr_type():
+    from jaxslide.estimation.svr import SVREstimator
+    return SVREstimator
+
+
+ESTIMATORS = {
+    "ideal": Estimator(_no_state, _ideal_step),
+    "raw": Estimator(_no_state, _raw_step),
+    "lstm": Estimator(_lstm_init, _lstm_step, _lstm_type),
+    "svr": Estimator(_no_state, _svr_step, _svr_type),
+}
 
 
 def get_estimator(name: str) -> Estimator:
     if name not in ESTIMATORS:
         raise ValueError(f"estimator must be one of {sorted(ESTIMATORS)}, got {name!r}")
     return ESTIMATORS[name]
+
+
+def check_estimator_weights(name: str, weights) -> None:
+    """Raise a clear error before tracing when ``weights`` does not suit estimator ``name``."""
+    estimator = get_estimator(name)
+    if estimator.weights_type is None:
+        return
+    expected = estimator.weights_type()
+    if not isinstance(weights, expected):
+        got = "no weights" if weights is None else type(weights).__name__
+        raise ValueError(f"estimator {name!r} needs SimParams.estimator to be "
+                         f"{expected.__name__} (load them with the estimator's load function or "
+                         f"give estimator_weights in the config), got {got}")

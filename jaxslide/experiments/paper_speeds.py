@@ -39,7 +39,7 @@ SPEED_JITTER = 0.02
 STANCE_JITTER = 0.2
 FRICTION_RANGE = (0.25, 0.35)
 
-TABLE_KEYS = ("controller", "speed", "mean_force", "std_force", "peak_force",
+TABLE_KEYS = ("controller", "estimator", "speed", "mean_force", "std_force", "peak_force",
               "transient_time", "progress", "frozen_time")
 
 
@@ -61,46 +61,64 @@ def paper_speed_scenarios(repetitions: int = 5, seed: int = 0,
         attractor_distance=PAPER_ATTRACTOR_DISTANCE)
 
 
+def result_label(controller: str, estimator: str) -> str:
+    """Key of one run in ``results``: the controller, with ``/estimator`` unless ideal."""
+    return controller if estimator == "ideal" else f"{controller}/{estimator}"
+
+
 def run_paper_speeds(repetitions: int = 5, seed: int = 0, controllers=CONTROLLERS,
                      params: SimParams | None = None, config: SimConfig | None = None,
-                     record: bool = False):
-    """Simulate every controller on the same scenarios.
+                     record: bool = False, estimators: dict | None = None):
+    """Simulate every controller under every estimator on the same scenarios.
 
-    Returns (rows, results): one row per (controller, speed) with the mean ± std over the
-    repetitions of each metric, and the raw :class:`SimResult` per controller.
+    estimators: name → weights (``SimParams.estimator``; None for ``ideal`` and ``raw``);
+        default: ``config.estimator`` with ``params.estimator``.
+    Returns (rows, results): one row per (estimator, controller, speed) with the mean ± std
+    over the repetitions of each metric, and the raw :class:`SimResult` per
+    :func:`result_label`.
     """
     params = params or SimParams()
     config = config or SimConfig(horizon=10.0)
     if record:
         config = dataclasses.replace(config, record=True)
+    if estimators is None:
+        estimators = {config.estimator: params.estimator}
     scenarios = paper_speed_scenarios(repetitions, seed)
     speeds = np.repeat(np.asarray(PAPER_SPEEDS), repetitions)
     rows, results = [], {}
-    for name in controllers:
-        p = params.replace(controller=params.controller.replace(kind=name))
-        result = jax.device_get(simulate(p, scenarios, config))
-        results[name] = result
-        m = result.metrics
-        for speed in PAPER_SPEEDS:
-            sel = np.isclose(speeds, speed)
-            row = {"controller": name, "speed": speed, "repetitions": int(sel.sum())}
-            for key in METRIC_NAMES:
-                values = np.asarray(getattr(m, key))[sel].astype(float)
-                row[key] = float(values.mean())
-                row[f"{key}_std"] = float(values.std())
-            # Table II reports the mean force and the spread of the force *during sliding*:
-            # pool the per-run means and per-run stds (law of total variance).
-            means = np.asarray(m.mean_force)[sel].astype(float)
-            stds = np.asarray(m.std_force)[sel].astype(float)
-            row["std_force"] = float(np.sqrt(np.mean(stds**2) + means.var()))
-            rows.append(row)
+    for estimator, weights in estimators.items():
+        est_config = dataclasses.replace(config, estimator=estimator)
+        for name in controllers:
+            p = params.replace(controller=params.controller.replace(kind=name), estimator=weights)
+            result = jax.device_get(simulate(p, scenarios, est_config))
+            results[result_label(name, estimator)] = result
+            rows += _speed_rows(result.metrics, speeds, name, estimator)
     return rows, results
+
+
+def _speed_rows(m, speeds, name, estimator):
+    rows = []
+    for speed in PAPER_SPEEDS:
+        sel = np.isclose(speeds, speed)
+        row = {"controller": name, "estimator": estimator, "speed": speed,
+               "repetitions": int(sel.sum())}
+        for key in METRIC_NAMES:
+            values = np.asarray(getattr(m, key))[sel].astype(float)
+            row[key] = float(values.mean())
+            row[f"{key}_std"] = float(values.std())
+        # Table II reports the mean force and the spread of the force *during sliding*:
+        # pool the per-run means and per-run stds (law of total variance).
+        means = np.asarray(m.mean_force)[sel].astype(float)
+        stds = np.asarray(m.std_force)[sel].astype(float)
+        row["std_force"] = float(np.sqrt(np.mean(stds**2) + means.var()))
+        rows.append(row)
+    return rows
 
 
 def format_table(rows) -> str:
     """The paper-comparison table as text."""
-    head = (f"{'controller':<11} {'speed':>5} | {'sliding force [N]':>17} {'paper':>14} | "
-            f"{'peak [N]':>8} | {'transient [s]':>13} {'paper':>11} | {'progress [m]':>12} | "
+    head = (f"{'controller':<11} {'estimator':<9} {'speed':>5} | {'sliding force [N]':>17} "
+            f"{'paper':>14} | {'peak [N]':>8} | {'transient [s]':>13} {'paper':>11} | {'progress [m]':>12} | "
             f"{'frozen [s]':>10} | {'settled':>7}")
     lines = [head, "-" * len(head)]
     for r in rows:
@@ -109,7 +127,7 @@ def format_table(rows) -> str:
         paper_f = f"{pm:.2f} ± {ps:.2f}" if r["controller"] == "sliding_ds" else ""
         paper_t = f"{tm:.2f} ± {ts:.2f}" if r["controller"] == "sliding_ds" else ""
         lines.append(
-            f"{r['controller']:<11} {r['speed']:>5.2f} | "
+            f"{r['controller']:<11} {r.get('estimator', 'ideal'):<9} {r['speed']:>5.2f} | "
             f"{r['mean_force']:>8.2f} ± {r['std_force']:>6.2f} {paper_f:>14} | "
             f"{r['peak_force']:>8.1f} | {r['transient_time']:>6.2f} ± {r['transient_time_std']:>4.2f} "
             f"{paper_t:>11} | {r['progress']:>12.2f} | {r['frozen_time']:>10.2f} | "
@@ -131,7 +149,8 @@ def plot_results(results, out_dir: Path, repetitions: int, controllers=("sliding
                  radius: float = PEDESTRIAN_BODY["adult"]["radius"]) -> list[Path]:
     """Write ``force_vs_time.png`` (contact force against time from onset, per speed: solid
     on the sensed bumper arc, dotted on the rigid hull) and ``paths.png`` (robot and
-    pedestrian paths, per speed). Needs recorded trajectories."""
+    pedestrian paths, per speed). Needs recorded trajectories. ``controllers``: the keys of
+    ``results`` to draw (:func:`result_label`)."""
     import matplotlib
     from matplotlib.patches import Circle
 
@@ -142,7 +161,8 @@ def plot_results(results, out_dir: Path, repetitions: int, controllers=("sliding
 
     out_dir.mkdir(parents=True, exist_ok=True)
     colors = {"sliding_ds": "tab:blue", "freeze": "tab:red", "none": "tab:gray",
-              "admittance": "tab:green"}
+              "admittance": "tab:green", "sliding_ds/lstm": "tab:purple",
+              "sliding_ds/raw": "tab:olive", "sliding_ds/svr": "tab:cyan"}
     fig, axes = plt.subplots(1, len(PAPER_SPEEDS), figsize=(4 * len(PAPER_SPEEDS), 3.4),
                              sharey=True)
     for col, speed in enumerate(PAPER_SPEEDS):

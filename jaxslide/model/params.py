@@ -92,13 +92,18 @@ class BumperSensor:
     The moment is bypassed more strongly off-centre (α_moment sin²γ), which biases the
     rigid-model contact angle. The transmitted wrench then passes a first-order lag τ
     (shell on padding: fast force changes are partly absorbed), cross-talk leaks into
-    F_z, M_x, M_y, and the sensor adds a constant offset and white noise.
+    F_z, M_x, M_y, and the sensor adds a constant offset and white noise. A contact at
+    height h above the sensor origin adds the lever-arm moments M_xS = h F_yS,
+    M_yS = -h F_xS of the lagged transmitted force (z_S points down, SPEC §1).
 
     shell_mass: () [kg] (0.9 kg ABS shell, paper)
     bypass_base, bypass_side, bypass_stiffening: () α_0, α_side, α_stiff [-]
     stiffening_force: () f_stiff [N];  bypass_moment: () α_moment [-]
     lag: () τ [s];  crosstalk: () fraction of f_n seen on F_z, M_x/r_b, M_y/r_b [-]
     force_noise: () [N];  moment_noise: () [N·m];  offset_scale: () offset std [N, N·m]
+    contact_height: () height h of a pedestrian's shin contact above the sensor origin,
+        along z_R [m] (0: the shell is a band at the sensor's height and the shin meets its
+        middle; the calibration grid of SPEC §8 spans -0.05 … 0.10 m around it)
     """
 
     shell_mass: float = 0.9
@@ -112,6 +117,7 @@ class BumperSensor:
     force_noise: float = 0.5
     moment_noise: float = 0.05
     offset_scale: float = 3.0
+    contact_height: float = 0.0
 
 
 @pytree_dataclass

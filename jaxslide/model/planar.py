@@ -12,8 +12,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from jaxslide.control.geometry import contact_wrench
-from jaxslide.model.params import PlantParams
+from jaxslide.control.geometry import BumperGeometry, contact_wrench
+from jaxslide.model.params import BumperSensor, PlantParams
 from jaxslide.model.scenarios import Scenarios
 from jaxslide.pytree import pytree_dataclass
 
@@ -131,32 +131,86 @@ def rigid_wrench(plant: PlantParams, contact: ContactInfo):
     return jnp.sum(w * contact.on_arc[:, None], axis=0)
 
 
+def bumper_bypass(sensor: BumperSensor, angle, normal_force):
+    """Fraction of a contact force that bypasses the F/T sensor through the padding and the
+    spring-loaded screws: α(γ, f) = α_0 + α_side sin²γ + α_stiff tanh(f / f_stiff).
+
+    angle γ [rad], normal_force f_n [N]: (...) → (...) [-]. See :class:`BumperSensor`.
+    """
+    side = jnp.sin(angle) ** 2
+    return (sensor.bypass_base + sensor.bypass_side * side
+            + sensor.bypass_stiffening * jnp.tanh(normal_force / sensor.stiffening_force))
+
+
+def bumper_transmission(sensor: BumperSensor, geometry: BumperGeometry, angle, normal_force,
+                        friction_force):
+    """Part of the contact wrench (SPEC §2) that reaches the F/T sensor, before its lag.
+
+    A force F = -f_n n + f_t t applied at c(γ) gives the rigid wrench w = contact_wrench(γ,
+    f_n, f_t); the sensor sees ((1 - α) w_x, (1 - α) w_y, (1 - α - α_moment sin²γ) w_z) with
+    α = :func:`bumper_bypass` (the moment is bypassed more off-centre).
+
+    angle γ [rad], normal_force f_n [N], friction_force f_t [N]: (...) broadcastable
+    → (..., 3) transmitted (F_xS, F_yS, M_zS) in S [N, N, N·m].
+    """
+    bypass = bumper_bypass(sensor, angle, normal_force)
+    side = jnp.sin(angle) ** 2
+    w = contact_wrench(angle, normal_force, friction_force, geometry)
+    through = jnp.stack([1.0 - bypass, 1.0 - bypass, 1.0 - bypass - sensor.bypass_moment * side],
+                        -1)
+    return w * through
+
+
+def sensor_lag(sensor: BumperSensor, lagged, transmitted, dt):
+    """One step of the shell-on-padding first-order lag τ ẏ = u - y (backward Euler, input
+    at the end of the step): y ← y + dt / (τ + dt) (u - y).
+
+    lagged y, transmitted u: (..., 3) (F_xS, F_yS, M_zS) [N, N, N·m];  dt: () [s] → (..., 3).
+    """
+    return lagged + (dt / (sensor.lag + dt)) * (transmitted - lagged)
+
+
+def sensor_output(sensor: BumperSensor, geometry: BumperGeometry, lagged, normal_force, height,
+                  offset, noise):
+    """Raw 6-axis F/T reading (F_x, F_y, F_z, M_x, M_y, M_z) in S.
+
+    F_x, F_y, M_z are the lagged transmitted wrench. A contact at height h above the sensor
+    origin (along z_R; z_S = -z_R, so the arm is r_S = (·, ·, -h)) adds the lever-arm moments
+    of the horizontal force, M = r × F: M_xS = h F_yS, M_yS = -h F_xS. Cross-talk leaks a
+    fraction of the normal force into F_z, M_x / r_b and M_y / r_b; then the offset and white
+    noise (std ``force_noise`` on forces, ``moment_noise`` on moments) are added.
+
+    lagged: (..., 3) [N, N, N·m];  normal_force f_n: (...) [N];  height h: (...) [m]
+    offset: (..., 6) [N, N·m];  noise: (..., 6) standard-normal draws → (..., 6).
+    """
+    fx, fy, mz = lagged[..., 0], lagged[..., 1], lagged[..., 2]
+    leak = sensor.crosstalk * normal_force
+    arm_leak = sensor.crosstalk * geometry.radius * normal_force
+    wrench = jnp.stack([fx, fy, leak, arm_leak + height * fy, arm_leak - height * fx, mz], -1)
+    scale = jnp.array([1.0, 1.0, 1.0, 0.0, 0.0, 0.0]) * sensor.force_noise + jnp.array(
+        [0.0, 0.0, 0.0, 1.0, 1.0, 1.0]) * sensor.moment_noise
+    return wrench + offset + scale * noise
+
+
 def transmitted_wrench(plant: PlantParams, contact: ContactInfo):
     """(3,) part of the arc contact wrench that reaches the F/T sensor (the rest bypasses it
-    through the padding and spring-loaded screws; see :class:`BumperSensor`)."""
-    s = plant.sensor
-    side = jnp.sin(contact.angle) ** 2
-    bypass = (s.bypass_base + s.bypass_side * side
-              + s.bypass_stiffening * jnp.tanh(contact.normal_force / s.stiffening_force))
-    w = contact_wrench(contact.angle, contact.normal_force, contact.friction_force, plant.geometry)
-    through = jnp.stack([1.0 - bypass, 1.0 - bypass, 1.0 - bypass - s.bypass_moment * side], -1)
-    return jnp.sum(w * through * contact.on_arc[:, None], axis=0)
+    through the padding and spring-loaded screws; see :func:`bumper_transmission`)."""
+    w = bumper_transmission(plant.sensor, plant.geometry, contact.angle, contact.normal_force,
+                            contact.friction_force)
+    return jnp.sum(w * contact.on_arc[:, None], axis=0)
 
 
 def sensor_reading(plant: PlantParams, scenario: Scenarios, state: PlantState,
                    contact: ContactInfo, noise):
-    """(6,) raw F/T reading (F_x, F_y, F_z, M_x, M_y, M_z) in S, offset and noise included.
+    """(6,) raw F/T reading (F_x, F_y, F_z, M_x, M_y, M_z) in S, offset and noise included
+    (:func:`sensor_output` of the lagged wrench, contacts at ``sensor.contact_height``).
 
     noise: (6,) standard-normal draws for this sample.
     """
     s = plant.sensor
     fn = jnp.sum(contact.normal_force * contact.on_arc)
-    r = plant.geometry.radius
-    wrench = jnp.stack([state.sensor[0], state.sensor[1], s.crosstalk * fn,
-                        s.crosstalk * r * fn, s.crosstalk * r * fn, state.sensor[2]])
-    scale = jnp.array([1.0, 1.0, 1.0, 0.0, 0.0, 0.0]) * s.force_noise + jnp.array(
-        [0.0, 0.0, 0.0, 1.0, 1.0, 1.0]) * s.moment_noise
-    return wrench + s.offset_scale * scenario.sensor_offset + scale * noise
+    return sensor_output(s, plant.geometry, state.sensor, fn, s.contact_height,
+                         s.offset_scale * scenario.sensor_offset, noise)
 
 
 def anchor(scenario: Scenarios, time):
@@ -220,8 +274,7 @@ def physics_step(plant: PlantParams, scenario: Scenarios, state: PlantState, com
     ped_velocity = state.ped_velocity + dt * ped_force / scenario.ped_mass[:, None]
     ped_position = state.ped_position + dt * ped_velocity
 
-    lag = plant.sensor.lag
-    sensor = state.sensor + (dt / (lag + dt)) * (transmitted_wrench(plant, contact) - state.sensor)
+    sensor = sensor_lag(plant.sensor, state.sensor, transmitted_wrench(plant, contact), dt)
     integral = state.servo_integral + dt * (error + windup)
     return PlantState(pose=pose, velocity=jnp.stack([v, w]), ped_position=ped_position,
                       ped_velocity=ped_velocity, sensor=sensor, servo_integral=integral,

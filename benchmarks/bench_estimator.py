@@ -1,0 +1,210 @@
+"""Estimator latency benchmark: the LSTM (and SVR) in JAX, batched and per single sample,
+next to the LiteRT interpreter running the paper's published model on the same machine.
+
+Rows (all on the same published weights where ``../shared/reference`` is present, imported
+from ``qolo_bumper_lstm.tflite``; otherwise freshly initialised weights and no LiteRT row):
+
+- ``lstm_jax_batched``: ``jit(lstm.predict)`` on a batch of windows, per batch size:
+  samples/s and µs per sample (what a batched study or offline log analysis pays);
+- ``lstm_jax_single``: one jitted call on one window (what one 200 Hz control period pays
+  with JAX, dispatch included);
+- ``lstm_numpy_runtime``: the robot runtime's NumPy forward (``deploy/jaxslide_runtime``)
+  on one window;
+- ``lstm_litert``: the LiteRT interpreter (``set_tensor``, ``invoke``, three
+  ``get_tensor``) on one window: the baseline; every row reports its ratio to it;
+- ``svr_jax_batched`` / ``svr_jax_single``: the published three ν-SVRs (45,303 support
+  vectors in all);
+- ``loop_*``: the closed-loop simulator (forward) with ``ideal`` and with ``lstm``
+  estimation, scenario-control-steps/s: the estimator's cost inside a tuning run.
+
+    python benchmarks/bench_estimator.py --json benchmarks/results/bench_estimator_cpu.json
+    python benchmarks/bench_estimator.py --quick --json /tmp/b.json   # smoke run
+
+Timing: median wall time over ``--repeats`` calls after a warm-up call, with
+``jax.block_until_ready``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "deploy"))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+from bench_sim import device_info, versions  # noqa: E402
+from jaxslide.estimation import lstm  # noqa: E402
+
+DEFAULT_BATCHES = (1, 64, 1024, 16384)
+QUICK_BATCHES = (1, 64)
+REFERENCE = Path(os.environ.get("JAXSLIDE_REFERENCE", ROOT.parent / "shared" / "reference"))
+
+
+def _median_seconds(fn, repeats):
+    fn()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def _windows(n, seed=0):
+    rng = np.random.default_rng(seed)
+    scale = np.array([100, 100, 10, 10, 10, 20.0], np.float32)
+    return (rng.normal(size=(n, lstm.WINDOW, lstm.CHANNELS)) * scale).astype(np.float32)
+
+
+def _row(name, batch, seconds, note=""):
+    return {"name": name, "batch": batch, "seconds_per_call": seconds,
+            "us_per_sample": 1e6 * seconds / batch, "samples_per_s": batch / seconds,
+            "note": note}
+
+
+def run(args) -> dict:
+    weights, source = None, "random init (../shared/reference absent)"
+    tflite_path = REFERENCE / "qolo_bumper_lstm.tflite"
+    if tflite_path.is_file():
+        from jaxslide.estimation.tflite_import import import_tflite
+        weights, source = import_tflite(tflite_path), f"imported {tflite_path.name}"
+    if weights is None:
+        weights = lstm.init_weights(jax.random.key(0))
+    batches = QUICK_BATCHES if args.quick else tuple(args.batches)
+    repeats = args.repeats
+    rows = []
+
+    predict = jax.jit(lstm.predict)
+    for batch in batches:
+        x = jnp.asarray(_windows(batch))
+        t = _median_seconds(lambda: predict(weights, x).block_until_ready(), repeats)
+        rows.append(_row("lstm_jax_batched", batch, t))
+    x1 = jnp.asarray(_windows(1))
+    rows.append(_row("lstm_jax_single", 1, _median_seconds(
+        lambda: predict(weights, x1).block_until_ready(), repeats), "one jitted call"))
+
+    from jaxslide_runtime.lstm import lstm_forward
+    arrays = {k: np.asarray(v, np.float64) for k, v in lstm.to_arrays(weights).items()}
+    w1 = np.asarray(x1[0], np.float64)
+    rows.append(_row("lstm_numpy_runtime", 1, _median_seconds(
+        lambda: lstm_forward(arrays, w1), repeats), "deploy/jaxslide_runtime, float64"))
+
+    litert = None
+    try:
+        from ai_edge_litert.interpreter import Interpreter
+    except ImportError:
+        Interpreter = None
+    if Interpreter is not None and tflite_path.is_file():
+        interp = Interpreter(model_path=str(tflite_path), num_threads=1)
+        interp.allocate_tensors()
+        inp = interp.get_input_details()[0]["index"]
+        outs = [o["index"] for o in interp.get_output_details()]
+        flat = np.asarray(x1).reshape(1, 36)
+
+        def call():
+            interp.set_tensor(inp, flat)
+            interp.invoke()
+            return [interp.get_tensor(o) for o in outs]
+
+        litert = _row("lstm_litert", 1, _median_seconds(call, repeats),
+                      "published model, LiteRT interpreter, 1 thread")
+        rows.append(litert)
+
+    svr_prefix = REFERENCE / "qolo_bumper_svr"
+    if (REFERENCE / "qolo_bumper_svr_Fx.npz").is_file():
+        from jaxslide.estimation import svr
+        model = svr.load_svr(svr_prefix)
+        svr_fn = jax.jit(svr.predict)
+        for batch in batches[:3]:
+            raw = jnp.asarray(_windows(batch)[:, -1])
+            rows.append(_row("svr_jax_batched", batch, _median_seconds(
+                lambda: svr_fn(model, raw).block_until_ready(), repeats)))
+        raw1 = jnp.asarray(_windows(1)[:, -1])
+        rows.append(_row("svr_jax_single", 1, _median_seconds(
+            lambda: svr_fn(model, raw1).block_until_ready(), repeats), "published ν-SVRs"))
+
+    loop = []
+    if not args.no_loop:
+        from jaxslide.model.scenarios import ScenarioConfig, generate_scenarios
+        from jaxslide.simulate import SimConfig, SimParams, simulate
+        n = 64 if args.quick else args.loop_batch
+        horizon = 0.5 if args.quick else 2.0
+        scenarios = generate_scenarios(ScenarioConfig(count=n, seed=0))
+        for name, est in (("ideal", None), ("lstm", weights)):
+            config = SimConfig(horizon=horizon, estimator=name)
+            params = SimParams(estimator=est)
+            t = _median_seconds(lambda: jax.block_until_ready(
+                simulate(params, scenarios, config).metrics.peak_force), max(1, repeats // 20))
+            steps = n * config.steps(params.controller.time_step)
+            loop.append({"name": f"loop_{name}", "batch": n, "horizon_s": horizon,
+                         "steps_per_s": steps / t, "seconds": t})
+
+    if litert is not None:
+        for r in rows:
+            r["speedup_vs_litert_per_sample"] = litert["us_per_sample"] / r["us_per_sample"]
+    return {
+        "benchmark": "jaxslide.estimation",
+        "unit": "microseconds per sample (one sample = one 6 x 6 window)",
+        "device": device_info(),
+        "versions": {**versions(), **_more_versions()},
+        "config": {"weights": source, "repeats": repeats, "batches": list(batches),
+                   "timing": "median wall time after 1 warm-up call, jax.block_until_ready"},
+        "results": rows,
+        "loop": loop,
+        "baseline": None if litert is None else {"name": "lstm_litert",
+                                                 "us_per_sample": litert["us_per_sample"]},
+        "paper_on_board_ms": {"lstm": 0.383, "svr": 10.63},
+    }
+
+
+def _more_versions():
+    out = {}
+    for name in ("flax", "ai_edge_litert"):
+        try:
+            module = __import__(name)
+            out[name] = getattr(module, "__version__", "unknown")
+        except ImportError:
+            out[name] = None
+    return out
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--json", help="write the report here")
+    parser.add_argument("--quick", action="store_true", help="smoke run: small batches")
+    parser.add_argument("--batches", type=int, nargs="+", default=list(DEFAULT_BATCHES))
+    parser.add_argument("--repeats", type=int, default=200)
+    parser.add_argument("--loop-batch", type=int, default=1024)
+    parser.add_argument("--no-loop", action="store_true", help="skip the closed-loop rows")
+    args = parser.parse_args(argv)
+    if args.quick:
+        args.repeats = min(args.repeats, 20)
+    report = run(args)
+    print(f"device: {report['device']}  weights: {report['config']['weights']}")
+    print(f"{'name':<20} {'batch':>6} {'us/sample':>11} {'samples/s':>12} {'vs LiteRT':>10}")
+    for r in report["results"]:
+        ratio = r.get("speedup_vs_litert_per_sample")
+        print(f"{r['name']:<20} {r['batch']:>6} {r['us_per_sample']:>11.3f} "
+              f"{r['samples_per_s']:>12.4g} {'-' if ratio is None else f'{ratio:.3g}x':>10}")
+    for r in report["loop"]:
+        print(f"{r['name']:<20} {r['batch']:>6} {r['steps_per_s']:>11.4g} steps/s (closed loop)")
+    if args.json:
+        path = Path(args.json)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(report, indent=2) + "\n")
+        print(f"wrote {path}")
+
+
+if __name__ == "__main__":
+    main()

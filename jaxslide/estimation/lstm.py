@@ -1,0 +1,261 @@
+"""The paper's LSTM contact estimator in Flax (SPEC §8) and its weights file.
+
+Architecture (the paper's training notebook): the last 6 raw F/T samples (F_x, F_y, F_z,
+M_x, M_y, M_z; offset removed; 200 Hz; oldest first) go through ``LSTM(12, tanh, sigmoid
+recurrent)``; the final hidden state feeds three heads
+
+- F_x: Dense 22 tanh → Dense 18 sigmoid → Dense 24 relu → Dense 1
+- F_y: Dense 26 sigmoid → Dense 24 sigmoid → Dense 1
+- M_z: Dense 16 relu → Dense 16 relu → Dense 1
+
+Our one addition is a fixed per-channel scaling around the network,
+``estimate = output_scale · net(window / input_scale)``, which keeps the tanh and sigmoid
+units of a freshly trained model out of saturation at forces of hundreds of newtons. The
+published model was trained on raw units: imported, both scales are 1 and the function is
+exactly the published one.
+
+Two interfaces: :func:`predict` on windows ``(..., 6, 6)`` or flattened ``(..., 36)`` (the
+published model's ``[1, 36]`` input), and :func:`push_sample` + :func:`predict` as a step
+function whose state is the window, carried through a simulation ``lax.scan`` exactly as the
+robot runtime fills its buffer (zeros before the first sample).
+
+Weights file (``.npz``, :func:`save_weights` / :func:`load_weights`), in the Keras layout
+that the paper's notebook produced, so that a lab can map its own model onto it:
+
+==============================  ==========  ================================================
+key                             shape       meaning
+==============================  ==========  ================================================
+``format``                      ()          ``"jaxslide-lstm-estimator"``
+``version``                     ()          1
+``source``                      ()          where the weights come from (free text)
+``input_scale``                 (6,)        divides the raw window per channel [N, N·m]
+``output_scale``                (3,)        multiplies (F_x, F_y, M_z) [N, N, N·m]
+``lstm/kernel``                 (6, 48)     input kernel, gates i, f, c, o (12 units each)
+``lstm/recurrent_kernel``       (12, 48)    recurrent kernel, same gate order
+``lstm/bias``                   (48,)       bias, same gate order
+``<head>/dense_<k>/kernel``     (in, out)   head ``fx``, ``fy`` or ``mz``, layer k
+``<head>/dense_<k>/bias``       (out,)
+==============================  ==========  ================================================
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxslide.pytree import pytree_dataclass
+
+#: Samples per window and channels per sample (the published model's [1, 36] input).
+WINDOW = 6
+CHANNELS = 6
+UNITS = 12
+GATES = ("i", "f", "c", "o")  # Keras order; Flax names them i, f, g, o
+_FLAX_GATE = {"i": "i", "f": "f", "c": "g", "o": "o"}
+#: Head layers as (features, activation); the last layer of each head is linear.
+HEADS = {
+    "fx": ((22, "tanh"), (18, "sigmoid"), (24, "relu"), (1, None)),
+    "fy": ((26, "sigmoid"), (24, "sigmoid"), (1, None)),
+    "mz": ((16, "relu"), (16, "relu"), (1, None)),
+}
+OUTPUTS = ("fx", "fy", "mz")
+FORMAT = "jaxslide-lstm-estimator"
+VERSION = 1
+_ACTIVATIONS = {"tanh": jnp.tanh, "sigmoid": jax.nn.sigmoid, "relu": jax.nn.relu, None: None}
+
+
+class BumperLSTM(nn.Module):
+    """LSTM(12) over the window, then the three heads. (..., 6, 6) → (..., 3)."""
+
+    units: int = UNITS
+
+    @nn.compact
+    def __call__(self, window):
+        cell = nn.LSTMCell(self.units, name="lstm")
+        batch = window.shape[:-2]
+        carry = (jnp.zeros(batch + (self.units,), window.dtype),) * 2
+        for k in range(window.shape[-2]):  # 6 steps, unrolled: no loop overhead on the robot
+            carry, hidden = cell(carry, window[..., k, :])
+        outputs = []
+        for head in OUTPUTS:
+            x = hidden
+            for k, (features, activation) in enumerate(HEADS[head]):
+                x = nn.Dense(features, name=f"{head}_{k}")(x)
+                if _ACTIVATIONS[activation] is not None:
+                    x = _ACTIVATIONS[activation](x)
+            outputs.append(x[..., 0])
+        return jnp.stack(outputs, -1)
+
+
+MODEL = BumperLSTM()
+
+
+@pytree_dataclass
+class LSTMWeights:
+    """Parameters of the estimator; every field is a leaf (gradients reach all of them).
+
+    params: Flax parameter tree of :class:`BumperLSTM` (float32)
+    input_scale: (6,) raw-window scale per channel [N, N·m]
+    output_scale: (3,) output scale (F_x, F_y, M_z) [N, N, N·m]
+    """
+
+    params: dict
+    input_scale: jnp.ndarray
+    output_scale: jnp.ndarray
+
+
+def init_weights(key, input_scale=None, output_scale=None) -> LSTMWeights:
+    """Fresh weights (Flax initialisers; the forget-gate bias starts at 1 as in Keras)."""
+    params = MODEL.init(key, jnp.zeros((1, WINDOW, CHANNELS), jnp.float32))["params"]
+    params = jax.tree_util.tree_map(lambda x: x, params)  # plain nested dicts
+    params["lstm"]["hf"]["bias"] = params["lstm"]["hf"]["bias"] + 1.0
+    return LSTMWeights(
+        params=params,
+        input_scale=jnp.ones(CHANNELS, jnp.float32) if input_scale is None
+        else jnp.asarray(input_scale, jnp.float32),
+        output_scale=jnp.ones(3, jnp.float32) if output_scale is None
+        else jnp.asarray(output_scale, jnp.float32))
+
+
+def predict(weights: LSTMWeights, window) -> jnp.ndarray:
+    """Estimated (F_x, F_y, M_z) in S [N, N, N·m], shape (..., 3).
+
+    window: (..., 6, 6) the last 6 raw samples, oldest first, or the flattened (..., 36).
+    """
+    window = jnp.asarray(window)
+    if window.shape[-1] == WINDOW * CHANNELS:
+        window = window.reshape(window.shape[:-1] + (WINDOW, CHANNELS))
+    if window.shape[-2:] != (WINDOW, CHANNELS):
+        raise ValueError(f"window: expected shape (..., {WINDOW}, {CHANNELS}) or "
+                         f"(..., {WINDOW * CHANNELS}), got {window.shape}")
+    x = window / weights.input_scale
+    return MODEL.apply({"params": weights.params}, x) * weights.output_scale
+
+
+def empty_window(dtype=jnp.float32) -> jnp.ndarray:
+    """(6, 6) window before the first sample: zeros, as the published runtime starts."""
+    return jnp.zeros((WINDOW, CHANNELS), dtype)
+
+
+def push_sample(window, raw) -> jnp.ndarray:
+    """Drop the oldest sample, append raw (6,): (6, 6) → (6, 6)."""
+    return jnp.concatenate([window[1:], jnp.asarray(raw, window.dtype)[None]], 0)
+
+
+def lstm_step(weights: LSTMWeights, window, raw):
+    """One estimator period: (window (6, 6), raw (6,)) → (new window, estimate (3,))."""
+    window = push_sample(window, raw)
+    return window, predict(weights, window)
+
+
+# ---------------------------------------------------------------------------------------
+# Weights file
+
+
+def _expected_shapes() -> dict[str, tuple]:
+    shapes = {"input_scale": (CHANNELS,), "output_scale": (3,),
+              "lstm/kernel": (CHANNELS, 4 * UNITS), "lstm/recurrent_kernel": (UNITS, 4 * UNITS),
+              "lstm/bias": (4 * UNITS,)}
+    for head, layers in HEADS.items():
+        width = UNITS
+        for k, (features, _) in enumerate(layers):
+            shapes[f"{head}/dense_{k}/kernel"] = (width, features)
+            shapes[f"{head}/dense_{k}/bias"] = (features,)
+            width = features
+    return shapes
+
+
+def to_arrays(weights: LSTMWeights) -> dict[str, np.ndarray]:
+    """The weights in the file's Keras layout (see the module docstring)."""
+    p = jax.tree_util.tree_map(np.asarray, weights.params)
+    cell = p["lstm"]
+    out = {
+        "input_scale": np.asarray(weights.input_scale, np.float32),
+        "output_scale": np.asarray(weights.output_scale, np.float32),
+        "lstm/kernel": np.concatenate([cell["i" + _FLAX_GATE[g]]["kernel"] for g in GATES], 1),
+        "lstm/recurrent_kernel": np.concatenate(
+            [cell["h" + _FLAX_GATE[g]]["kernel"] for g in GATES], 1),
+        "lstm/bias": np.concatenate([cell["h" + _FLAX_GATE[g]]["bias"] for g in GATES], 0),
+    }
+    for head, layers in HEADS.items():
+        for k in range(len(layers)):
+            out[f"{head}/dense_{k}/kernel"] = p[f"{head}_{k}"]["kernel"]
+            out[f"{head}/dense_{k}/bias"] = p[f"{head}_{k}"]["bias"]
+    return {k: np.asarray(v, np.float32) for k, v in out.items()}
+
+
+def from_arrays(arrays: dict, where: str = "weights") -> LSTMWeights:
+    """Validated inverse of :func:`to_arrays`; errors name the key, its shape and the
+    expected one."""
+    expected = _expected_shapes()
+    missing = sorted(set(expected) - set(arrays))
+    if missing:
+        raise ValueError(f"{where}: missing array(s) {missing}")
+    a = {}
+    for key, shape in expected.items():
+        value = np.asarray(arrays[key])
+        if value.shape != shape:
+            raise ValueError(f"{where}: {key} has shape {value.shape}, expected {shape}")
+        if not np.issubdtype(value.dtype, np.number) or not np.all(np.isfinite(value)):
+            raise ValueError(f"{where}: {key} must hold finite numbers")
+        a[key] = jnp.asarray(value, jnp.float32)
+    for key in ("input_scale", "output_scale"):
+        if not np.all(np.asarray(a[key]) > 0):
+            raise ValueError(f"{where}: {key} must be positive, got {np.asarray(a[key])}")
+    cell = {}
+    for j, g in enumerate(GATES):
+        cols = slice(j * UNITS, (j + 1) * UNITS)
+        cell["i" + _FLAX_GATE[g]] = {"kernel": a["lstm/kernel"][:, cols]}
+        cell["h" + _FLAX_GATE[g]] = {"kernel": a["lstm/recurrent_kernel"][:, cols],
+                                      "bias": a["lstm/bias"][cols]}
+    params = {"lstm": cell}
+    for head, layers in HEADS.items():
+        for k in range(len(layers)):
+            params[f"{head}_{k}"] = {"kernel": a[f"{head}/dense_{k}/kernel"],
+                                     "bias": a[f"{head}/dense_{k}/bias"]}
+    return LSTMWeights(params=params, input_scale=a["input_scale"],
+                       output_scale=a["output_scale"])
+
+
+def save_weights(path, weights: LSTMWeights, source: str = "") -> None:
+    """Write the weights file (see the module docstring)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "wb") as f:  # an open file: np.savez would otherwise append ".npz"
+        np.savez(f, format=np.array(FORMAT), version=np.array(VERSION),
+                 source=np.array(source), **to_arrays(weights))
+
+
+def load_weights(path) -> LSTMWeights:
+    """Read and validate a weights file written by :func:`save_weights` (or by
+    ``jaxslide estimator import-tflite``)."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"LSTM weights file {path} does not exist")
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            arrays = {k: data[k] for k in data.files}
+    except (ValueError, OSError) as e:
+        raise ValueError(f"{path}: not a jaxslide LSTM weights file (.npz): {e}") from None
+    fmt = str(arrays.get("format", ""))
+    if fmt != FORMAT:
+        raise ValueError(f"{path}: format is {fmt!r}, expected {FORMAT!r}")
+    version = int(arrays.get("version", -1))
+    if version != VERSION:
+        raise ValueError(f"{path}: version {version} is not supported (this jaxslide reads "
+                         f"version {VERSION})")
+    return from_arrays(arrays, where=str(path))
+
+
+def weights_source(path) -> str:
+    """The ``source`` note of a weights file."""
+    with np.load(path, allow_pickle=False) as data:
+        return str(data["source"]) if "source" in data.files else ""
+
+
+def parameter_count(weights: LSTMWeights) -> int:
+    return sum(math.prod(x.shape) for x in jax.tree_util.tree_leaves(weights.params))
