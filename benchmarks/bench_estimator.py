@@ -11,7 +11,8 @@ from ``qolo_bumper_lstm.tflite``; otherwise freshly initialised weights and no L
 - ``lstm_numpy_runtime``: the robot runtime's NumPy forward (``deploy/jaxslide_runtime``)
   on one window;
 - ``lstm_litert``: the LiteRT interpreter (``set_tensor``, ``invoke``, three
-  ``get_tensor``) on one window: the baseline; every row reports its ratio to it;
+  ``get_tensor``) on one window: the baseline; every row reports its ratio to it (where
+  LiteRT or the published model is absent, the NumPy runtime row is the baseline);
 - ``svr_jax_batched`` / ``svr_jax_single``: the published three ν-SVRs (45,303 support
   vectors in all);
 - ``loop_*``: the closed-loop simulator (forward) with ``ideal`` and with ``lstm``
@@ -97,8 +98,9 @@ def run(args) -> dict:
     from jaxslide_runtime.lstm import lstm_forward
     arrays = {k: np.asarray(v, np.float64) for k, v in lstm.to_arrays(weights).items()}
     w1 = np.asarray(x1[0], np.float64)
-    rows.append(_row("lstm_numpy_runtime", 1, _median_seconds(
-        lambda: lstm_forward(arrays, w1), repeats), "deploy/jaxslide_runtime, float64"))
+    numpy_row = _row("lstm_numpy_runtime", 1, _median_seconds(
+        lambda: lstm_forward(arrays, w1), repeats), "deploy/jaxslide_runtime, float64")
+    rows.append(numpy_row)
 
     litert = None
     try:
@@ -121,18 +123,20 @@ def run(args) -> dict:
                       "published model, LiteRT interpreter, 1 thread")
         rows.append(litert)
 
+    from jaxslide.estimation import svr
     svr_prefix = REFERENCE / "qolo_bumper_svr"
     if (REFERENCE / "qolo_bumper_svr_Fx.npz").is_file():
-        from jaxslide.estimation import svr
-        model = svr.load_svr(svr_prefix)
-        svr_fn = jax.jit(svr.predict)
-        for batch in batches[:3]:
-            raw = jnp.asarray(_windows(batch)[:, -1])
-            rows.append(_row("svr_jax_batched", batch, _median_seconds(
-                lambda: svr_fn(model, raw).block_until_ready(), repeats)))
-        raw1 = jnp.asarray(_windows(1)[:, -1])
-        rows.append(_row("svr_jax_single", 1, _median_seconds(
-            lambda: svr_fn(model, raw1).block_until_ready(), repeats), "published ν-SVRs"))
+        model, svr_source = svr.load_svr(svr_prefix), "published"
+    else:  # random models of the published sizes: the cost is the same
+        model, svr_source = _random_svr(svr), "random, published sizes"
+    svr_fn = jax.jit(svr.predict)
+    for batch in batches[:3]:
+        raw = jnp.asarray(_windows(batch)[:, -1])
+        rows.append(_row("svr_jax_batched", batch, _median_seconds(
+            lambda: svr_fn(model, raw).block_until_ready(), repeats)))
+    raw1 = jnp.asarray(_windows(1)[:, -1])
+    rows.append(_row("svr_jax_single", 1, _median_seconds(
+        lambda: svr_fn(model, raw1).block_until_ready(), repeats), f"{svr_source} ν-SVRs"))
 
     loop = []
     if not args.no_loop:
@@ -150,22 +154,39 @@ def run(args) -> dict:
             loop.append({"name": f"loop_{name}", "batch": n, "horizon_s": horizon,
                          "steps_per_s": steps / t, "seconds": t})
 
-    if litert is not None:
-        for r in rows:
-            r["speedup_vs_litert_per_sample"] = litert["us_per_sample"] / r["us_per_sample"]
+    # The baseline: LiteRT on the published model; where it cannot run (no reference folder
+    # or no ai-edge-litert, e.g. on the GPU machines), the robot runtime's NumPy forward.
+    baseline = litert if litert is not None else numpy_row
+    for r in rows:
+        r["speedup_vs_baseline_per_sample"] = baseline["us_per_sample"] / r["us_per_sample"]
     return {
         "benchmark": "jaxslide.estimation",
         "unit": "microseconds per sample (one sample = one 6 x 6 window)",
         "device": device_info(),
         "versions": {**versions(), **_more_versions()},
-        "config": {"weights": source, "repeats": repeats, "batches": list(batches),
+        "config": {"weights": source, "svr": svr_source, "repeats": repeats,
+                   "batches": list(batches),
                    "timing": "median wall time after 1 warm-up call, jax.block_until_ready"},
         "results": rows,
         "loop": loop,
-        "baseline": None if litert is None else {"name": "lstm_litert",
-                                                 "us_per_sample": litert["us_per_sample"]},
+        "baseline": {"name": baseline["name"], "us_per_sample": baseline["us_per_sample"]},
         "paper_on_board_ms": {"lstm": 0.383, "svr": 10.63},
     }
+
+
+#: Support vectors of the published models (F_x, F_y, M_z).
+PUBLISHED_SUPPORT_VECTORS = (13886, 1441, 29976)
+
+
+def _random_svr(svr):
+    rng = np.random.default_rng(0)
+    models = {}
+    for name, n in zip(svr.OUTPUTS, PUBLISHED_SUPPORT_VECTORS):
+        models[name] = svr.SVRModel(
+            mu=rng.normal(size=5), sigma=rng.uniform(1, 10, 5), sv=rng.normal(size=(n, 5)),
+            alpha=rng.normal(size=n), bias=np.float64(rng.normal()),
+            kernel_scale=np.float64(svr.KERNEL_SCALE))
+    return svr.SVREstimator(**models)
 
 
 def _more_versions():
@@ -192,9 +213,10 @@ def main(argv=None):
         args.repeats = min(args.repeats, 20)
     report = run(args)
     print(f"device: {report['device']}  weights: {report['config']['weights']}")
-    print(f"{'name':<20} {'batch':>6} {'us/sample':>11} {'samples/s':>12} {'vs LiteRT':>10}")
+    print(f"baseline: {report['baseline']['name']}")
+    print(f"{'name':<20} {'batch':>6} {'us/sample':>11} {'samples/s':>12} {'vs base':>10}")
     for r in report["results"]:
-        ratio = r.get("speedup_vs_litert_per_sample")
+        ratio = r.get("speedup_vs_baseline_per_sample")
         print(f"{r['name']:<20} {r['batch']:>6} {r['us_per_sample']:>11.3f} "
               f"{r['samples_per_s']:>12.4g} {'-' if ratio is None else f'{ratio:.3g}x':>10}")
     for r in report["loop"]:

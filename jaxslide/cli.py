@@ -135,7 +135,8 @@ def _estimator_train(args) -> int:
     print(f"LSTM: {summary['epochs']} epochs in {summary['lstm_seconds']:.1f} s, best "
           f"validation loss {summary['best_validation_loss']:.5f}")
     if "svr_seconds" in summary:
-        print(f"SVR baseline: fitted in {summary['svr_seconds']:.1f} s")
+        print(f"SVR baseline: fitted in {summary['svr_seconds']:.1f} s, kernel scales "
+              f"{summary['svr_kernel_scales']}")
     print(f"wrote {Path(args.out) / 'lstm.npz'}")
     return 0
 

@@ -50,6 +50,6 @@ def test_bench_estimator_quick_writes_the_json(tmp_path):
         assert row["us_per_sample"] > 0 and row["samples_per_s"] > 0, row
     assert [r["name"] for r in report["loop"]] == ["loop_ideal", "loop_lstm"]
     assert all(r["steps_per_s"] > 0 for r in report["loop"])
-    if "lstm_litert" in names:  # the published model and LiteRT are present
-        assert report["baseline"]["name"] == "lstm_litert"
-        assert all("speedup_vs_litert_per_sample" in r for r in report["results"])
+    expected = "lstm_litert" if "lstm_litert" in names else "lstm_numpy_runtime"
+    assert report["baseline"]["name"] == expected
+    assert all(r["speedup_vs_baseline_per_sample"] > 0 for r in report["results"])

@@ -42,6 +42,8 @@ def test_training_writes_its_outputs_and_learns(trained):
     assert len(history) == 3 and summary["epochs"] == 3
     assert history[-1]["train_loss"] < 0.5 * history[0]["train_loss"]
     assert "trained by jaxslide" in lstm.weights_source(out / "lstm.npz")
+    assert set(summary["svr_kernel_scales"]) == {"fx", "fy", "mz"}
+    assert set(summary["svr_kernel_scales"].values()) <= set(train.SVRConfig().kernel_scales)
     # Even a short training beats the raw sensor on the held-out test sets (the bypass and
     # the lag are learnable).
     splits = ds.load_splits(out / "data")
@@ -93,6 +95,8 @@ def test_training_config_errors(tmp_path):
         ({"data": {"matlab": 3}}, "data.matlab"),
         ({"training": {"learning_rate": 1e-4, "final_learning_rate": 1e-3}},
          "must not exceed"),
+        ({"svr": {"kernel_scales": []}}, "svr.kernel_scales"),
+        ({"svr": {"kernel_scales": [1.0, 0.0]}}, r"svr.kernel_scales\[1\]"),
     ]
     for table, message in cases:
         with pytest.raises(ConfigError, match=message):

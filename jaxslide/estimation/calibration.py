@@ -50,7 +50,7 @@ format of :mod:`jaxslide.estimation.dataset`, its metadata the split name and th
 ``metadata.json`` (format, version, this description, the config, the grid and the size of
 each file).
 
-Run ``python -m jaxslide.estimation.calibration configs/calibration.toml OUT_DIR``.
+Run ``jaxslide estimator generate --config configs/calibration.toml --out DIR``.
 """
 
 from __future__ import annotations
@@ -59,7 +59,6 @@ import dataclasses
 import functools
 import json
 import math
-import sys
 from pathlib import Path
 from typing import Any
 
@@ -450,20 +449,3 @@ def write_calibration(directory: str | Path, datasets: dict[str, CalibrationData
     paths["metadata"] = directory / "metadata.json"
     paths["metadata"].write_text(json.dumps(metadata, indent=2, ensure_ascii=False) + "\n")
     return paths
-
-
-def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
-    if len(argv) != 2:
-        print("usage: python -m jaxslide.estimation.calibration CONFIG.toml OUT_DIR",
-              file=sys.stderr)
-        return 2
-    config = load_calibration_config(argv[0])
-    paths = write_calibration(argv[1], generate_calibration(config), config)
-    for name, path in paths.items():
-        print(f"{name}: {path}")
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

@@ -63,8 +63,9 @@ SVR_RANGES = {
     "max_samples": (0, 200_000, True),
     "nu": (1e-3, 1.0, False),
     "c": (1e-6, 1e9, False),
-    "kernel_scale": (1e-4, 1e4, False),
+    "validation_samples": (1, 10_000_000, True),
 }
+KERNEL_SCALE_RANGE = (1e-3, 1e3)
 #: Floor of the per-channel input scale [N, N·m]: channels that hardly move (cross-talk
 #: axes in small data sets) are not blown up.
 MIN_INPUT_SCALE = 1e-2
@@ -91,14 +92,17 @@ class TrainingConfig:
 @dataclasses.dataclass(frozen=True)
 class SVRConfig:
     """ν-SVR baseline settings: fit on ``max_samples`` random training samples (ν-SVR
-    training is O(n²): about 50 s for 3 × 5,000 samples on 2 CPU cores); ``kernel_scale`` as
-    in the published models; box constraint ``c`` (absent: MATLAB ``fitrsvm``'s default,
-    IQR(target) / 1.349, which the published models' α suggest)."""
+    training is O(n²): 15–50 s for 3 × 5,000 samples on 2 CPU cores, depending on the kernel
+    scale). For each output the kernel scale κ is chosen among ``kernel_scales`` by the error
+    std on ``validation_samples`` random validation samples (the published models use
+    κ = 0.56, MATLAB's heuristic on the paper's data). Box constraint ``c`` (absent: MATLAB
+    ``fitrsvm``'s default, IQR(target) / 1.349, which the published models' α suggest)."""
 
     max_samples: int = 5000
     nu: float = 0.5
     c: float | None = None
-    kernel_scale: float = 0.56
+    kernel_scales: tuple[float, ...] = (0.56, 1.0, 2.0, 4.0)
+    validation_samples: int = 20000
 
 
 @dataclasses.dataclass(frozen=True)
@@ -116,8 +120,9 @@ class EstimatorTrainConfig:
             path = [str(p) for p in path]
         elif path is not None:
             path = str(path)
-        return {"data": {"source": self.source, "path": path},
-                "training": dataclasses.asdict(self.training), "svr": dataclasses.asdict(self.svr)}
+        table = {"data": {"source": self.source, "path": path},
+                 "training": dataclasses.asdict(self.training), "svr": dataclasses.asdict(self.svr)}
+        return json.loads(json.dumps(table))  # JSON types: compares equal to a re-read file
 
 
 def _numbers(section, table, ranges):
@@ -157,7 +162,17 @@ def train_config_from_dict(table: dict, base: Path | None = None) -> EstimatorTr
     if training.final_learning_rate > training.learning_rate:
         raise ConfigError(f"training.final_learning_rate = {training.final_learning_rate} must "
                           f"not exceed learning_rate = {training.learning_rate}")
-    svr = SVRConfig(**_numbers("svr", table.get("svr", {}), SVR_RANGES))
+    svr_table = dict(table.get("svr", {}))
+    scales = svr_table.pop("kernel_scales", None)
+    svr_kwargs = _numbers("svr", svr_table, {**SVR_RANGES, "kernel_scales": None})
+    if scales is not None:
+        if not isinstance(scales, list) or not scales:
+            raise ConfigError(f"svr.kernel_scales: expected a non-empty list of numbers in "
+                              f"{list(KERNEL_SCALE_RANGE)}, got {scales!r}")
+        svr_kwargs["kernel_scales"] = tuple(
+            float(check_number("svr", f"kernel_scales[{i}]", v, *KERNEL_SCALE_RANGE))
+            for i, v in enumerate(scales))
+    svr = SVRConfig(**svr_kwargs)
     return EstimatorTrainConfig(source=source, path=path, training=training, svr=svr)
 
 
@@ -371,11 +386,43 @@ def train(config: EstimatorTrainConfig, out, resume: bool = False, progress: boo
                "lstm_seconds": time.perf_counter() - start}
     if config.svr.max_samples > 0:
         t0 = time.perf_counter()
-        train_data = splits["train"]
-        model = svr.fit_svr_estimator(
-            np.asarray(train_data.measured), np.asarray(train_data.applied),
-            nu=config.svr.nu, C=config.svr.c, kernel_scale=config.svr.kernel_scale,
-            max_samples=config.svr.max_samples, seed=config.training.seed)
+        model, chosen = fit_svr_baseline(splits["train"], splits["validation"], config.svr,
+                                         config.training.seed)
         svr.save_svr(out / "svr", model)
         summary["svr_seconds"] = time.perf_counter() - t0
+        summary["svr_kernel_scales"] = chosen
+    (out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
     return summary
+
+
+def fit_svr_baseline(train_data: ds.CalibrationData, validation: ds.CalibrationData,
+                     config: SVRConfig, seed: int):
+    """The paper's ν-SVR per output on the current sample, κ chosen on validation data.
+
+    Returns (SVREstimator, {output: chosen κ}).
+    """
+    from jaxslide.estimation import svr
+
+    rng = np.random.default_rng(seed)
+    n, n_val = train_data.measured.shape[0], validation.measured.shape[0]
+    keep = np.sort(rng.choice(n, min(n, config.max_samples), replace=False))
+    check = np.sort(rng.choice(n_val, min(n_val, config.validation_samples), replace=False))
+    inputs = np.asarray(train_data.measured, np.float64)[keep][:, list(svr.SVR_INPUTS)]
+    targets = np.asarray(train_data.applied, np.float64)[keep]
+    val_raw = jnp.asarray(np.asarray(validation.measured)[check][:, list(svr.SVR_INPUTS)])
+    val_targets = np.asarray(validation.applied)[check]
+    predict = jax.jit(svr.svr_predict)
+    models, chosen = {}, {}
+    for j, name in enumerate(svr.OUTPUTS):
+        best = None
+        for scale in config.kernel_scales:
+            model = svr.fit_svr(inputs, targets[:, j], nu=config.nu, C=config.c,
+                                kernel_scale=scale, max_samples=None)
+            if len(config.kernel_scales) == 1:
+                best = (0.0, scale, model)
+                break
+            error = float(np.std(np.asarray(predict(model, val_raw)) - val_targets[:, j]))
+            if best is None or error < best[0]:
+                best = (error, scale, model)
+        models[name], chosen[name] = best[2], best[1]
+    return svr.SVREstimator(**models), chosen
