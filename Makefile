@@ -1,4 +1,4 @@
-# Two commands for a fresh clone:  make demo  (the main job)  and  make test.
+# Two commands for a fresh clone:  make demo  (the main job: a tuning run)  and  make test.
 PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
@@ -13,13 +13,15 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/jaxslide experiment paper-speeds --out results/paper-speeds
+	$(BIN)/jaxslide tune --config configs/tune.toml --out results/tune
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_sim.py --json results/bench_sim.json
+	$(BIN)/python benchmarks/bench_estimator.py --json results/bench_estimator.json
+	$(BIN)/python benchmarks/bench_tune.py --json results/bench_tune.json
 
 clean:
 	rm -rf $(VENV) results

@@ -4,6 +4,8 @@
     jaxslide simulate --config FILE --out DIR    a batch of scenarios from a config file
     jaxslide estimator generate|train|evaluate|predict|import-tflite ...
                                                  the learned contact estimator (SPEC §8)
+    jaxslide tune --config FILE --out DIR        gain tuning (gradients or CMA-ES)
+    jaxslide sensitivity --config FILE --out DIR d metric / d gain per scenario
 """
 
 from __future__ import annotations
@@ -188,6 +190,46 @@ def _estimator_import_tflite(args) -> int:
     return 0
 
 
+def _tune(args) -> int:
+    from jaxslide.tune.tuner import load_tune_config, tune
+
+    config = load_tune_config(args.config)
+    if args.method:
+        import dataclasses
+        config = dataclasses.replace(
+            config, settings=dataclasses.replace(config.settings, method=args.method))
+    if args.steps:
+        import dataclasses
+        config = dataclasses.replace(
+            config, settings=dataclasses.replace(config.settings, steps=args.steps))
+    s = config.settings
+    print(f"tuning {', '.join(s.gains)} with {s.method}: {s.steps} steps of "
+          f"{config.run.scenarios.count} scenarios, {config.run.sim.horizon} s horizon, "
+          f"held-out set of {s.eval_count}")
+    report = tune(config, args.out, resume=args.resume, progress=not args.no_progress)
+    print(f"\n{report['rollouts']} scenario rollouts in {report['seconds']:.1f} s")
+    for name in ("gains.json", "report.json", "curves.json", "curves.png", "config.json"):
+        print(f"wrote {Path(args.out) / name}")
+    return 0
+
+
+def _add_tune_parser(sub):
+    tu = sub.add_parser(
+        "tune", help="tune the sliding-DS gains over batches of collision scenarios",
+        description="Tune M, lambda_n, F_n, xi_max (and optionally lambda_t, F_a) by gradients "
+                    "through the batched simulation (or CMA-ES); prints before/after tables "
+                    "on a held-out set and writes gains.json, report.json, curves.json/png.")
+    tu.add_argument("--config", default="configs/tune.toml",
+                    help="tuning config (default configs/tune.toml)")
+    tu.add_argument("--out", required=True, help="output directory")
+    tu.add_argument("--method", choices=("adam", "cmaes"), help="override tune.method")
+    tu.add_argument("--steps", type=int, help="override tune.steps")
+    tu.add_argument("--resume", action="store_true",
+                    help="continue from DIR/checkpoint.npz (same config)")
+    tu.add_argument("--no-progress", action="store_true", help="no progress bar")
+    tu.set_defaults(func=_tune)
+
+
 def _add_estimator_parser(sub):
     est = sub.add_parser("estimator", help="the learned contact estimator (SPEC §8)")
     est_sub = est.add_subparsers(dest="estimator_command", required=True)
@@ -291,6 +333,9 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--out", required=True, help="output directory for metrics.json")
     sim.set_defaults(func=_simulate)
     _add_estimator_parser(sub)
+    _add_tune_parser(sub)
+    from jaxslide.tune.sensitivity import add_sensitivity_parser
+    add_sensitivity_parser(sub)
     return parser
 
 

@@ -26,12 +26,27 @@ separately) sampled at the 200 Hz control rate:
   ``reconnect_gap`` without contact) beyond the first, over all pedestrians.
 - ``hull_contact_time``: time with more than ``event_force`` on the rigid hull [s];
   ``peak_hull_force``: the largest force on the hull [N].
+
+Smooth surrogates, for gradient-based tuning (the metrics above that count time or episodes
+are piecewise constant in the gains: their gradients are zero almost everywhere). With
+σ the logistic function, w_f = ``force_width`` and w_v = ``speed_width``, and the arc force
+f = Σ_p on_arc_p f_p taken with the smooth arc weight:
+
+- ``soft_time_above_quasi_static``: Σ_p ∫ σ((f_p - 130 N) / w_f) dt [s];
+- ``soft_out_of_band_time``: ∫ σ((f - contact_force) / w_f) σ((|f - F_n| - band) / w_f) dt,
+  the time in contact with the force outside F_n ± band: transient plus any later excursions
+  [s] (|·| smoothed as √(x² + w_f²));
+- ``soft_frozen_time``: ∫ (1 - arrived) σ((frozen_speed - |v|) / w_v) dt [s];
+- ``hull_impulse``: ∫ Σ_p (1 - on_arc_p) f_p dt, force on the unsensed hull [N·s];
+- ``bystander_impulse``: ∫ Σ_{p ≥ 1} f_p dt, force on the bystanders (pedestrian 0 is the
+  one the scenario aims at) [N·s].
 """
 
 from __future__ import annotations
 
 import dataclasses
 
+import jax
 import jax.numpy as jnp
 
 from jaxslide.model.params import ISO_LOWER_LEG_QUASI_STATIC_LIMIT, ISO_LOWER_LEG_TRANSIENT_LIMIT
@@ -51,6 +66,8 @@ class MetricConfig:
     transient_limit: float = ISO_LOWER_LEG_TRANSIENT_LIMIT  # [N]
     frozen_speed: float = 0.05  # [m/s]
     goal_radius: float = 0.15  # [m]
+    force_width: float = 5.0  # [N] width of the smooth surrogates' force thresholds
+    speed_width: float = 0.02  # [m/s] width of the smooth frozen-speed threshold
 
 
 @pytree_dataclass
@@ -78,6 +95,11 @@ class MetricState:
     episodes: jnp.ndarray  # (P,)
     hull_time: jnp.ndarray
     hull_peak: jnp.ndarray
+    soft: jnp.ndarray  # (5,) the smooth surrogates, in the order of SURROGATE_NAMES
+
+
+SURROGATE_NAMES = ("soft_time_above_quasi_static", "soft_out_of_band_time", "soft_frozen_time",
+                   "hull_impulse", "bystander_impulse")
 
 
 @pytree_dataclass
@@ -105,6 +127,11 @@ class Metrics:
     secondary_collisions: jnp.ndarray
     hull_contact_time: jnp.ndarray
     peak_hull_force: jnp.ndarray
+    soft_time_above_quasi_static: jnp.ndarray
+    soft_out_of_band_time: jnp.ndarray
+    soft_frozen_time: jnp.ndarray
+    hull_impulse: jnp.ndarray
+    bystander_impulse: jnp.ndarray
 
 
 METRIC_NAMES = tuple(f.name for f in dataclasses.fields(Metrics))
@@ -118,7 +145,8 @@ def init_metric_state(point, attractor, n_pedestrians: int) -> MetricState:
         iso=jnp.zeros(4, point.dtype), frozen_time=z, arrived=z, arrival_time=z,
         start=point, lateral=z, last_distance=jnp.linalg.norm(attractor - point),
         gap=jnp.full((n_pedestrians,), 1e3, point.dtype),
-        episodes=jnp.zeros((n_pedestrians,), point.dtype), hull_time=z, hull_peak=z)
+        episodes=jnp.zeros((n_pedestrians,), point.dtype), hull_time=z, hull_peak=z,
+        soft=jnp.zeros(len(SURROGATE_NAMES), point.dtype))
 
 
 def update_metric_state(cfg: MetricConfig, m: MetricState, *, time, dt, force_limit,
@@ -165,6 +193,18 @@ def update_metric_state(cfg: MetricConfig, m: MetricState, *, time, dt, force_li
 
     touching = ped_forces > cfg.event_force
     new_episode = touching & (m.gap > cfg.reconnect_gap)
+
+    wf, wv = cfg.force_width, cfg.speed_width
+    f_arc = jnp.sum(on_arc * ped_forces)
+    error = jnp.sqrt((f_arc - force_limit) ** 2 + wf * wf)
+    bystanders = jnp.arange(ped_forces.shape[0]) >= 1
+    soft = m.soft + dt * jnp.stack([
+        jnp.sum(jax.nn.sigmoid((ped_forces - cfg.quasi_static_limit) / wf)),
+        jax.nn.sigmoid((f_arc - cfg.contact_force) / wf)
+        * jax.nn.sigmoid((error - cfg.band) / wf),
+        (1.0 - m.arrived) * jax.nn.sigmoid((cfg.frozen_speed - jnp.abs(speed)) / wv),
+        jnp.sum((1.0 - on_arc) * ped_forces),
+        jnp.sum(jnp.where(bystanders, ped_forces, 0.0))])
     return MetricState(
         peak=jnp.maximum(m.peak, f), contacted=contacted, onset_time=onset_time, run=run,
         run_sum=run_sum, run_sumsq=run_sumsq, settled=settled, settle_time=settle_time,
@@ -176,7 +216,7 @@ def update_metric_state(cfg: MetricConfig, m: MetricState, *, time, dt, force_li
         gap=jnp.where(touching, 0.0, m.gap + dt),
         episodes=m.episodes + new_episode.astype(f.dtype),
         hull_time=m.hull_time + dt * (hull_force > cfg.event_force).astype(f.dtype),
-        hull_peak=jnp.maximum(m.hull_peak, hull_force))
+        hull_peak=jnp.maximum(m.hull_peak, hull_force), soft=soft)
 
 
 def _moments(stats):
@@ -209,4 +249,5 @@ def finalize_metrics(m: MetricState, *, horizon, dt, force_limit, attractor) -> 
         time_to_goal=jnp.where(m.arrived > 0.5, m.arrival_time, horizon),
         reached_goal=m.arrived > 0.5, lateral_deviation=m.lateral, frozen_time=m.frozen_time,
         secondary_collisions=jnp.maximum(total - 1.0, 0.0), hull_contact_time=m.hull_time,
-        peak_hull_force=m.hull_peak)
+        peak_hull_force=m.hull_peak,
+        **{name: m.soft[i] for i, name in enumerate(SURROGATE_NAMES)})

@@ -53,3 +53,21 @@ def test_bench_estimator_quick_writes_the_json(tmp_path):
     expected = "lstm_litert" if "lstm_litert" in names else "lstm_numpy_runtime"
     assert report["baseline"]["name"] == expected
     assert all(r["speedup_vs_baseline_per_sample"] > 0 for r in report["results"])
+
+
+def test_bench_tune_quick_writes_the_json(tmp_path):
+    out = tmp_path / "bench_tune.json"
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks" / "bench_tune.py"), "--quick", "--json",
+         str(out)], cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    report = json.loads(out.read_text())
+    assert {"platform", "device_kind"} <= set(report["device"])
+    (row,) = report["seeds"]
+    for method in ("adam", "cmaes"):
+        run = row[method]
+        assert run["rollouts"] > 0 and run["curve"][0]["rollouts"] == 0
+        best = [p["best_held_out"] for p in run["curve"]]
+        assert best == sorted(best, reverse=True)  # best-so-far never increases
+    assert row["cmaes"]["rollouts"] == 1 * 4 * 4 and row["adam"]["rollouts"] == 2 * 4

@@ -61,16 +61,16 @@ def test_resume_continues_to_the_same_result(tmp_path, monkeypatch):
     train.train(config, straight, progress=False)
 
     interrupted = tmp_path / "interrupted"
-    real_save = train._save_checkpoint
+    real_save = train.save_checkpoint
 
     def save_then_crash(*args, **kwargs):
         real_save(*args, **kwargs)
         raise KeyboardInterrupt  # the machine goes down after the first epoch's checkpoint
 
-    monkeypatch.setattr(train, "_save_checkpoint", save_then_crash)
+    monkeypatch.setattr(train, "save_checkpoint", save_then_crash)
     with pytest.raises(KeyboardInterrupt):
         train.train(config, interrupted, progress=False)
-    monkeypatch.setattr(train, "_save_checkpoint", real_save)
+    monkeypatch.setattr(train, "save_checkpoint", real_save)
     assert not (interrupted / "lstm.npz").exists()
     train.train(config, interrupted, resume=True, progress=False)
 

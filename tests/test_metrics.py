@@ -74,6 +74,19 @@ def reference_metrics(tr, i, attractor, cfg: MetricConfig, f_n=45.0, f_a=15.0, d
                 episodes += 1
             gap = 0.0 if touching else gap + dt
     out["secondary_collisions"] = max(episodes - 1, 0)
+
+    # Smooth surrogates.
+    sig = lambda x: 1.0 / (1.0 + np.exp(-x))
+    wf, wv = cfg.force_width, cfg.speed_width
+    f_arc = (on_arc * force).sum(-1)
+    error = np.sqrt((f_arc - f_n) ** 2 + wf * wf)
+    out["soft_time_above_quasi_static"] = dt * sig((force - cfg.quasi_static_limit) / wf).sum()
+    out["soft_out_of_band_time"] = dt * np.sum(sig((f_arc - cfg.contact_force) / wf)
+                                               * sig((error - cfg.band) / wf))
+    not_arrived = np.arange(T) <= first  # the arrival sample itself still counts
+    out["soft_frozen_time"] = dt * np.sum(not_arrived * sig((cfg.frozen_speed - np.abs(speed)) / wv))
+    out["hull_impulse"] = dt * ((1.0 - on_arc) * force).sum()
+    out["bystander_impulse"] = dt * force[:, 1:].sum()
     return out
 
 

@@ -42,6 +42,7 @@ import numpy as np
 import optax
 from tqdm import tqdm
 
+from jaxslide.checkpoint import load_checkpoint, save_checkpoint
 from jaxslide.estimation import dataset as ds
 from jaxslide.estimation import lstm
 from jaxslide.validate import ConfigError, check_number, check_unknown
@@ -276,27 +277,6 @@ def dataset_loss(weights, windows, targets, delta, chunk=16384) -> float:
     return total / max(windows.shape[0], 1)
 
 
-def _save_checkpoint(path: Path, weights, opt_state, best, meta: dict):
-    leaves = jax.tree_util.tree_leaves((weights, opt_state, best))
-    tmp = path.with_suffix(".tmp")
-    with open(tmp, "wb") as f:
-        np.savez(f, meta=np.array(json.dumps(meta)),
-                 **{f"leaf_{i:04d}": np.asarray(x) for i, x in enumerate(leaves)})
-    tmp.replace(path)  # a crash mid-write leaves the previous checkpoint intact
-
-
-def _load_checkpoint(path: Path, template):
-    with np.load(path, allow_pickle=False) as data:
-        meta = json.loads(str(data["meta"]))
-        leaves = [data[f"leaf_{i:04d}"] for i in range(len(data.files) - 1)]
-    treedef = jax.tree_util.tree_structure(template)
-    if treedef.num_leaves != len(leaves):
-        raise ValueError(f"{path}: checkpoint holds {len(leaves)} arrays, this run expects "
-                         f"{treedef.num_leaves}")
-    restored = jax.tree_util.tree_unflatten(treedef, [jnp.asarray(x) for x in leaves])
-    return restored, meta
-
-
 def train_lstm(splits: dict, training: TrainingConfig, out: Path | None = None,
                resume: bool = False, progress: bool = True, config_dict: dict | None = None):
     """Train the LSTM on ``splits['train']``, select on ``splits['validation']``.
@@ -323,7 +303,7 @@ def train_lstm(splits: dict, training: TrainingConfig, out: Path | None = None,
     first_epoch = 0
     checkpoint = out / "checkpoint.npz" if out is not None else None
     if resume and checkpoint is not None and checkpoint.is_file():
-        (weights, opt_state, best), meta = _load_checkpoint(checkpoint, (weights, opt_state, best))
+        (weights, opt_state, best), meta = load_checkpoint(checkpoint, (weights, opt_state, best))
         if config_dict is not None and meta.get("config") != config_dict:
             raise ValueError(f"{checkpoint}: written by a different config; use a new --out "
                              f"directory or the same config to resume")
@@ -352,8 +332,8 @@ def train_lstm(splits: dict, training: TrainingConfig, out: Path | None = None,
                         "seconds": time.perf_counter() - start})
         if checkpoint is not None and ((epoch + 1) % training.checkpoint_every == 0
                                        or epoch + 1 == training.epochs):
-            _save_checkpoint(checkpoint, weights, opt_state, best,
-                             {"epoch": epoch, "history": history, "config": config_dict})
+            save_checkpoint(checkpoint, (weights, opt_state, best),
+                            {"epoch": epoch, "history": history, "config": config_dict})
     bar.close()
     return best, history
 

@@ -1,0 +1,121 @@
+"""Gradient tuning against CMA-ES on the same objective, batches and bounds.
+
+For each seed, runs ``jaxslide tune`` with ``method = adam`` and with ``method = cmaes``
+(``population`` candidates per generation, each on the same minibatch of the step) from the
+config's starting gains, and records the held-out objective (exact mode, the config's
+held-out set for that seed) against the scenario-rollouts used. A gradient rollout counts as
+one rollout like a forward one (its wall time, about 3× a forward's, is reported beside).
+
+Reported per seed: each method's curve and best held-out objective; the rollouts adam
+needed to reach CMA-ES's final best (``adam_rollouts_to_cmaes_best``) and the ratio
+``cmaes_rollouts / adam_rollouts_to_cmaes_best`` (the issue's target: at least 5).
+
+    python benchmarks/bench_tune.py --json benchmarks/results/bench_tune_cpu.json
+    python benchmarks/bench_tune.py --quick --json /tmp/t.json      # smoke run
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+from bench_sim import device_info, versions  # noqa: E402
+from jaxslide.tune.tuner import load_tune_config, tune  # noqa: E402
+
+
+def _run(config, method, steps, seed, eval_every, population, out):
+    settings = dataclasses.replace(config.settings, method=method, steps=steps, seed=seed,
+                                   eval_every=eval_every, checkpoint_every=steps,
+                                   population=population)
+    t0 = time.perf_counter()
+    report = tune(dataclasses.replace(config, settings=settings), out, progress=False,
+                  log=lambda *_: None)
+    seconds = time.perf_counter() - t0
+    curves = json.loads((Path(out) / "curves.json").read_text())
+    points = [(c["rollouts"], c["held_out_objective"]) for c in curves
+              if c["held_out_objective"] is not None]
+    best, running = [], float("inf")
+    for rollouts, value in points:
+        running = min(running, value)
+        best.append({"rollouts": rollouts, "held_out": value, "best_held_out": running})
+    return {"method": method, "steps": steps, "rollouts": report["rollouts"],
+            "seconds": seconds, "curve": best, "final_best": running,
+            "gains_after": report["gains_after"]}
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--config", default=str(ROOT / "configs" / "tune.toml"))
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--adam-steps", type=int, default=40)
+    parser.add_argument("--cmaes-steps", type=int, default=25)
+    parser.add_argument("--population", type=int, default=8)
+    parser.add_argument("--eval-every", type=int, default=5)
+    parser.add_argument("--count", type=int, help="override scenarios per step")
+    parser.add_argument("--horizon", type=float, help="override the horizon [s]")
+    parser.add_argument("--eval-count", type=int, help="override the held-out set size")
+    parser.add_argument("--quick", action="store_true", help="smoke run: tiny batches")
+    parser.add_argument("--json", help="write the report here")
+    args = parser.parse_args(argv)
+    if args.quick:
+        args.seeds, args.adam_steps, args.cmaes_steps, args.population = [0], 2, 1, 4
+        args.count, args.horizon, args.eval_count, args.eval_every = 4, 1.0, 4, 1
+    config = load_tune_config(args.config)
+    run = config.run
+    if args.count or args.horizon:
+        run = dataclasses.replace(
+            run, scenarios=dataclasses.replace(run.scenarios, count=args.count or run.scenarios.count),
+            sim=dataclasses.replace(run.sim, horizon=args.horizon or run.sim.horizon))
+    settings = config.settings
+    if args.eval_count:
+        settings = dataclasses.replace(settings, eval_count=args.eval_count)
+    config = dataclasses.replace(config, run=run, settings=settings)
+
+    seeds = []
+    for seed in args.seeds:
+        with tempfile.TemporaryDirectory() as tmp:
+            adam = _run(config, "adam", args.adam_steps, seed, args.eval_every, args.population,
+                        Path(tmp) / "adam")
+            cmaes = _run(config, "cmaes", args.cmaes_steps, seed,
+                         max(1, args.eval_every // 2), args.population, Path(tmp) / "cmaes")
+        reach = next((p["rollouts"] for p in adam["curve"]
+                      if p["best_held_out"] <= cmaes["final_best"] and p["rollouts"] > 0), None)
+        row = {"seed": seed, "adam": adam, "cmaes": cmaes,
+               "adam_rollouts_to_cmaes_best": reach,
+               "rollout_ratio": (cmaes["rollouts"] / reach) if reach else None}
+        seeds.append(row)
+        ratio = "not reached" if reach is None else f"{row['rollout_ratio']:.1f}x"
+        print(f"seed {seed}: adam best {adam['final_best']:.4f} ({adam['rollouts']} rollouts, "
+              f"{adam['seconds']:.0f} s); cmaes best {cmaes['final_best']:.4f} "
+              f"({cmaes['rollouts']} rollouts, {cmaes['seconds']:.0f} s); adam reaches cmaes' "
+              f"best after {reach} rollouts: {ratio}", flush=True)
+    report = {
+        "benchmark": "jaxslide.tune gradient vs CMA-ES",
+        "device": device_info(), "versions": versions(),
+        "config": {"file": args.config, "scenarios_per_step": config.run.scenarios.count,
+                   "horizon": config.run.sim.horizon, "held_out": config.settings.eval_count,
+                   "eval_mode": config.settings.eval_mode, "population": args.population,
+                   "adam_steps": args.adam_steps, "cmaes_steps": args.cmaes_steps,
+                   "tuned": list(config.settings.gains),
+                   "learning_rate": config.settings.learning_rate,
+                   "sigma": config.settings.sigma},
+        "seeds": seeds,
+    }
+    if args.json:
+        path = Path(args.json)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(report, indent=1) + "\n")
+        print(f"wrote {path}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,35 @@
+"""Checkpoints of training and tuning runs: a pytree's leaves in one ``.npz`` plus a JSON
+``meta`` entry, written atomically (a crash mid-write leaves the previous checkpoint)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+def save_checkpoint(path: Path, tree, meta: dict) -> None:
+    """Write the leaves of ``tree`` (in tree order) and ``meta`` (JSON) to ``path``."""
+    path = Path(path)
+    leaves = jax.tree_util.tree_leaves(tree)
+    tmp = path.with_suffix(".tmp")
+    with open(tmp, "wb") as f:
+        np.savez(f, meta=np.array(json.dumps(meta)),
+                 **{f"leaf_{i:04d}": np.asarray(x) for i, x in enumerate(leaves)})
+    tmp.replace(path)
+
+
+def load_checkpoint(path: Path, template):
+    """(tree shaped like ``template``, meta); errors if the leaf count does not match."""
+    path = Path(path)
+    with np.load(path, allow_pickle=False) as data:
+        meta = json.loads(str(data["meta"]))
+        leaves = [data[f"leaf_{i:04d}"] for i in range(len(data.files) - 1)]
+    treedef = jax.tree_util.tree_structure(template)
+    if treedef.num_leaves != len(leaves):
+        raise ValueError(f"{path}: checkpoint holds {len(leaves)} arrays, this run expects "
+                         f"{treedef.num_leaves}")
+    return jax.tree_util.tree_unflatten(treedef, [jnp.asarray(x) for x in leaves]), meta

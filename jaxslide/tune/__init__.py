@@ -1,0 +1,1 @@
+"""What we optimise: gain tuning and sensitivity studies over batches of collision scenarios."""

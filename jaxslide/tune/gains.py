@@ -1,0 +1,90 @@
+"""Tuned gains kept inside their SPEC §4 ranges by a smooth reparametrisation.
+
+Each tuned gain g ∈ (lo, hi) is written g = lo + (hi − lo) σ(z) with σ the logistic function
+and z ∈ ℝ unconstrained: the optimiser (optax or CMA-ES) moves z, every z gives a valid
+gain, and dg/dz = (hi − lo) σ(z)(1 − σ(z)) > 0 is smooth. Gains not tuned keep their base
+values. If F_a is tuned, F_r is kept at min(F_r, F_a) so the hysteresis stays well-formed.
+
+One coupling on top of SPEC §4's ranges: the force limit stays :data:`FORCE_MARGIN` above
+the activation force, F_n ∈ (max(10, F_a + 5 N), 65). Below F_a the law would switch itself
+off at the force it regulates to and chatter at its activation threshold (an unconstrained
+run on ``configs/tune.toml`` went to F_n = 13 N < F_a = 15 N); the paper's F_n = 45 N sits
+well above F_a = 15 N.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+
+from jaxslide.control.sliding_ds import GAIN_RANGES, SlidingDSGains
+
+#: The gains the paper tuned by hand (SPEC §4): M, λ_n, F_n, ξ_max.
+DEFAULT_TUNED = ("virtual_mass", "normal_damping", "force_limit", "max_contact_speed")
+#: Optionally tuned as well: λ_t, F_a.
+OPTIONAL_TUNED = ("tangential_damping", "activation_force")
+TUNABLE = DEFAULT_TUNED + OPTIONAL_TUNED
+#: A gain at a range bound starts this fraction of the range inside it (σ(z) ≠ 0, 1).
+BOUND_MARGIN = 1e-3
+#: F_n is kept at least this far above F_a [N].
+FORCE_MARGIN = 5.0
+
+
+def check_tuned(names) -> tuple[str, ...]:
+    names = tuple(names)
+    bad = [n for n in names if n not in TUNABLE]
+    if bad or not names or len(set(names)) != len(names):
+        raise ValueError(f"tuned gains {list(names)}: give distinct names from {list(TUNABLE)}")
+    return names
+
+
+def bounds(name: str, activation_force=None):
+    """(lo, hi) of a tuned gain; F_n's lower bound follows F_a (see the module docstring)."""
+    lo, hi = GAIN_RANGES[name]
+    if name == "force_limit" and activation_force is not None:
+        lo = jnp.maximum(lo, activation_force + FORCE_MARGIN)
+    return lo, hi
+
+
+def _activation(gains: SlidingDSGains, names, values):
+    if "activation_force" in names:
+        return values[names.index("activation_force")]
+    return gains.activation_force
+
+
+def to_unconstrained(gains: SlidingDSGains, names) -> np.ndarray:
+    """(len(names),) z with from_unconstrained(z) = gains (clipped BOUND_MARGIN inside)."""
+    names = tuple(names)
+    value = np.array([float(getattr(gains, n)) for n in names])
+    fa = float(_activation(gains, names, value))
+    z = []
+    for n, v in zip(names, value):
+        lo, hi = (float(b) for b in bounds(n, fa))
+        u = np.clip((v - lo) / (hi - lo), BOUND_MARGIN, 1.0 - BOUND_MARGIN)
+        z.append(np.log(u) - np.log1p(-u))
+    return np.array(z)
+
+
+def from_unconstrained(z, base: SlidingDSGains, names) -> SlidingDSGains:
+    """Gains with ``names`` set from z (traceable; z: (len(names),))."""
+    names = tuple(names)
+    u = 1.0 / (1.0 + jnp.exp(-jnp.asarray(z)))
+    values = {}
+    if "activation_force" in names:  # first: F_n's bound depends on it
+        lo, hi = bounds("activation_force")
+        values["activation_force"] = lo + (hi - lo) * u[names.index("activation_force")]
+    fa = values.get("activation_force", base.activation_force)
+    for i, n in enumerate(names):
+        if n not in values:
+            lo, hi = bounds(n, fa)
+            values[n] = lo + (hi - lo) * u[i]
+    gains = base.replace(**values)
+    if "activation_force" in names:
+        gains = gains.replace(release_force=jnp.minimum(gains.release_force,
+                                                        gains.activation_force))
+    return gains
+
+
+def gains_dict(gains: SlidingDSGains) -> dict[str, float]:
+    """Every SPEC §4 gain by name (the ``gains.json`` layout)."""
+    return {n: float(getattr(gains, n)) for n in GAIN_RANGES}

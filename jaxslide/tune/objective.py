@@ -1,0 +1,122 @@
+"""The tuning objective over a batch of scenarios, built from the SPEC §7 metrics.
+
+Per scenario, a weighted sum of dimensionless terms, each built so that its gradient with
+respect to the gains is informative (the counted metrics — time above a limit, transient
+time, time frozen, collision episodes — are piecewise constant in the gains, so their smooth
+surrogates of :mod:`jaxslide.metrics` stand in for them):
+
+=========================  ===============================================  ======  =======
+term                       per scenario                                     weight  at M0
+=========================  ===============================================  ======  =======
+``time_above_limit``       soft time above the ISO/TS 15066 quasi-static    2.0     0.137
+                           limit (130 N), Σ over pedestrians [s] / 1 s
+``impulse_above_limit``    impulse above the quasi-static + above the       1.0     2.97
+                           transient limit (260 N) [N·s] / 10 N·s
+``peak_force``             peak bumper force / 260 N (the transient limit)  0.5     1.55
+``force_tracking``         √(force error² + force std²) / 20 N over the     0.5     3.91
+                           sliding phase: the RMS of f - F_n in band units
+``transient_time``         soft time in contact outside F_n ± 20 N / 1 s    0.5     3.73
+``progress``               1 - progress / start distance to the attractor   5.0     0.140
+``frozen_time``            soft time slower than 0.05 m/s before arrival    0.5     1.19
+                           [s] / 1 s
+``secondary_collisions``   (hull impulse + bystander impulse) / 10 N·s      1.0     1.24
+=========================  ===============================================  ======  =======
+
+"at M0": the term's mean at the paper's gains on the held-out set of ``configs/tune.toml``
+(512 scenarios, 10 s, exact mode). The weights bring every weighted term to 0.3–3 there, with
+the safety terms (time and impulse above the ISO limits) and the collisions with others
+largest; progress is weighted up so that a controller that freezes cannot look safe. Over
+the batch the costs are combined by their ``mean`` or, with ``risk = "cvar"``, by the
+conditional value at risk: the mean of the worst ``cvar_fraction`` of the scenarios (tail
+risk: the collisions that hurt).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax.numpy as jnp
+
+from jaxslide.metrics import Metrics
+from jaxslide.model.params import ISO_LOWER_LEG_TRANSIENT_LIMIT
+
+TERMS = ("time_above_limit", "impulse_above_limit", "peak_force", "force_tracking",
+         "transient_time", "progress", "frozen_time", "secondary_collisions")
+RISKS = ("mean", "cvar")
+#: Normalising scales of the terms (see the module docstring).
+IMPULSE_SCALE = 10.0  # [N·s]
+TIME_SCALE = 1.0  # [s]
+TRACKING_BAND = 20.0  # [N], the transient band of the metrics
+TRACKING_EPS = 1.0  # [N] keeps the RMS differentiable at zero error
+
+
+@dataclasses.dataclass(frozen=True)
+class ObjectiveWeights:
+    """Weight of each term (static: part of the jit key). Zero switches a term off."""
+
+    time_above_limit: float = 2.0
+    impulse_above_limit: float = 1.0
+    peak_force: float = 0.5
+    force_tracking: float = 0.5
+    transient_time: float = 0.5
+    progress: float = 5.0
+    frozen_time: float = 0.5
+    secondary_collisions: float = 1.0
+
+
+@dataclasses.dataclass(frozen=True)
+class Objective:
+    """weights; risk: ``mean`` or ``cvar``; cvar_fraction: share of worst scenarios."""
+
+    weights: ObjectiveWeights = ObjectiveWeights()
+    risk: str = "mean"
+    cvar_fraction: float = 0.1
+
+    def __post_init__(self):
+        if self.risk not in RISKS:
+            raise ValueError(f"objective.risk = {self.risk!r} is not one of {list(RISKS)}")
+        if not 0.0 < self.cvar_fraction <= 1.0:
+            raise ValueError(f"objective.cvar_fraction = {self.cvar_fraction} is outside (0, 1]")
+
+
+def objective_terms(metrics: Metrics, start_distance) -> dict[str, jnp.ndarray]:
+    """The unweighted terms, each of shape (N,).
+
+    start_distance: (N,) or () distance from the tracked point to the attractor at t = 0 [m].
+    """
+    return {
+        "time_above_limit": metrics.soft_time_above_quasi_static / TIME_SCALE,
+        "impulse_above_limit": (metrics.impulse_above_quasi_static
+                                + metrics.impulse_above_transient) / IMPULSE_SCALE,
+        "peak_force": metrics.peak_force / ISO_LOWER_LEG_TRANSIENT_LIMIT,
+        "force_tracking": jnp.sqrt(metrics.force_error ** 2 + metrics.std_force ** 2
+                                   + TRACKING_EPS ** 2) / TRACKING_BAND,
+        "transient_time": metrics.soft_out_of_band_time / TIME_SCALE,
+        "progress": 1.0 - metrics.progress / start_distance,
+        "frozen_time": metrics.soft_frozen_time / TIME_SCALE,
+        "secondary_collisions": (metrics.hull_impulse + metrics.bystander_impulse) / IMPULSE_SCALE,
+    }
+
+
+def scenario_costs(objective: Objective, metrics: Metrics, start_distance) -> jnp.ndarray:
+    """(N,) weighted cost per scenario."""
+    terms = objective_terms(metrics, start_distance)
+    w = objective.weights
+    return sum(getattr(w, name) * terms[name] for name in TERMS if getattr(w, name) != 0.0)
+
+
+def aggregate(objective: Objective, costs) -> jnp.ndarray:
+    """Mean, or CVaR: the mean of the ⌈fraction · N⌉ largest costs (a sort: its gradient
+    flows to exactly those scenarios)."""
+    if objective.risk == "mean":
+        return jnp.mean(costs)
+    k = max(1, math.ceil(objective.cvar_fraction * costs.shape[0]))
+    return jnp.mean(jnp.sort(costs)[-k:])
+
+
+def start_distance(scenarios, lookahead: float) -> jnp.ndarray:
+    """(N,) distance from the planner's tracked point to the attractor at t = 0 [m]."""
+    pose = scenarios.robot_pose
+    point = pose[:, :2] + lookahead * jnp.stack([jnp.cos(pose[:, 2]), jnp.sin(pose[:, 2])], -1)
+    return jnp.linalg.norm(scenarios.attractor - point, axis=-1)

@@ -1,0 +1,405 @@
+"""Gain tuning through the batched simulation: optax on gradients, or CMA-ES.
+
+``jaxslide tune --config configs/tune.toml --out DIR`` runs :func:`tune`. The config holds
+the run config tables of :mod:`jaxslide.config` — ``[scenarios]`` (the training
+distribution; ``count`` scenarios per step), ``[simulation]``, ``[controller]`` and
+``[controller.gains]`` (the starting gains) — plus::
+
+    [tune]              # TuneSettings: method, gains, steps, learning_rate, ...
+    [objective]         # risk = "mean" | "cvar", cvar_fraction
+    [objective.weights] # ObjectiveWeights (jaxslide/tune/objective.py)
+
+Gradient method (``adam``): each step draws a fresh minibatch of scenarios from the seeded
+generator (seed derived from (tune.seed, step)), takes ``value_and_grad`` of the objective
+through the whole closed loop in the controller's ``smooth`` mode, with each control period
+rematerialised (``jax.checkpoint``: memory ∝ horizon × carry, bounded for 10 s horizons),
+clips the gradient's global norm and applies Adam to the unconstrained gains
+(:mod:`jaxslide.tune.gains`). ``cmaes``: the same objective on the same minibatches and
+bounds, one generation (``population`` candidates) per step, with the ``cma`` package.
+Every ``eval_every`` steps the current gains are scored on a held-out scenario set drawn
+from its own seed, in ``eval_mode`` (``exact``: the switches the robot runs).
+
+DIR receives: ``gains.json`` (the tuned gains by SPEC §4 name), ``report.json`` (before/after
+metrics on the held-out set, overall, per speed and per pedestrian type, and the objective's
+terms), ``config.json`` (the resolved config), ``curves.json`` and ``curves.png`` (training
+and held-out objective against steps and scenario-rollouts, and the gains), and
+``checkpoint.npz``; ``resume`` continues from the checkpoint to the same result.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from tqdm import tqdm
+
+from jaxslide.checkpoint import load_checkpoint, save_checkpoint
+from jaxslide.config import RunConfig, run_config_from_dict
+from jaxslide.metrics import METRIC_NAMES
+from jaxslide.model.scenarios import PEDESTRIAN_TYPES, generate_scenarios, load_config
+from jaxslide.simulate import SimConfig, SimParams, simulate
+from jaxslide.tune import gains as gain_map
+from jaxslide.tune.objective import (TERMS, Objective, ObjectiveWeights, aggregate,
+                                     objective_terms, scenario_costs, start_distance)
+from jaxslide.validate import ConfigError, check_choice, check_number, check_unknown
+
+METHODS = ("adam", "cmaes")
+EVAL_MODES = ("exact", "smooth")
+SETTING_RANGES = {
+    "steps": (1, 100_000, True),
+    "learning_rate": (1e-6, 10.0, False),
+    "gradient_clip": (1e-6, 1e6, False),
+    "eval_count": (1, 1_000_000, True),
+    "eval_every": (1, 100_000, True),
+    "checkpoint_every": (1, 100_000, True),
+    "seed": (0, 2**31 - 1, True),
+    "population": (2, 1024, True),
+    "sigma": (1e-3, 10.0, False),
+}
+REPORT_METRICS = ("peak_force", "mean_force", "std_force", "transient_time",
+                  "time_above_quasi_static", "impulse_above_quasi_static", "progress",
+                  "frozen_time", "secondary_collisions", "hull_contact_time")
+
+
+@dataclasses.dataclass(frozen=True)
+class TuneSettings:
+    """The ``[tune]`` table.
+
+    method: ``adam`` (gradients) or ``cmaes``;  gains: the SPEC §4 names tuned
+    steps: optimiser steps (CMA-ES: generations);  learning_rate: Adam's, on z
+    gradient_clip: global-norm clip;  eval_count: held-out scenarios
+    eval_every, checkpoint_every: in steps;  eval_mode: controller mode of the evaluation
+    seed: of the minibatch stream, the held-out set and CMA-ES
+    population: CMA-ES candidates per generation;  sigma: CMA-ES initial step size on z
+    """
+
+    method: str = "adam"
+    gains: tuple[str, ...] = gain_map.DEFAULT_TUNED
+    steps: int = 40
+    learning_rate: float = 0.15
+    gradient_clip: float = 1.0
+    eval_count: int = 256
+    eval_every: int = 5
+    checkpoint_every: int = 5
+    eval_mode: str = "exact"
+    seed: int = 0
+    population: int = 8
+    sigma: float = 0.5
+
+
+@dataclasses.dataclass(frozen=True)
+class TuneConfig:
+    run: RunConfig
+    settings: TuneSettings = TuneSettings()
+    objective: Objective = Objective()
+    source: dict = dataclasses.field(default_factory=dict)  # the config as read
+
+
+def tune_config_from_dict(table: dict[str, Any]) -> TuneConfig:
+    table = dict(table)
+    tune_table = dict(table.pop("tune", {}))
+    objective_table = dict(table.pop("objective", {}))
+    run = run_config_from_dict(table)
+    if run.params.controller.kind != "sliding_ds":
+        raise ConfigError(f"controller.kind = {run.params.controller.kind!r}: the tuner tunes "
+                          f"the sliding_ds gains")
+    known = [f.name for f in dataclasses.fields(TuneSettings)]
+    check_unknown("tune", tune_table, known)
+    kwargs: dict[str, Any] = {}
+    for name, value in tune_table.items():
+        if name == "method":
+            kwargs[name] = check_choice("tune", name, value, METHODS)
+        elif name == "eval_mode":
+            kwargs[name] = check_choice("tune", name, value, EVAL_MODES)
+        elif name == "gains":
+            if not isinstance(value, list):
+                raise ConfigError(f"tune.gains: expected a list of names, got {value!r}")
+            try:
+                kwargs[name] = gain_map.check_tuned(value)
+            except ValueError as e:
+                raise ConfigError(f"tune.{e}") from None
+        else:
+            lo, hi, integer = SETTING_RANGES[name]
+            v = check_number("tune", name, value, lo, hi, integer=integer)
+            kwargs[name] = v if integer else float(v)
+    weights_table = dict(objective_table.pop("weights", {}))
+    check_unknown("objective", objective_table, ("risk", "cvar_fraction"))
+    check_unknown("objective.weights", weights_table, TERMS)
+    weights = ObjectiveWeights(**{k: float(check_number("objective.weights", k, v, 0.0, 1e6))
+                                  for k, v in weights_table.items()})
+    obj_kwargs: dict[str, Any] = {"weights": weights}
+    if "risk" in objective_table:
+        obj_kwargs["risk"] = check_choice("objective", "risk", objective_table["risk"],
+                                          ("mean", "cvar"))
+    if "cvar_fraction" in objective_table:
+        obj_kwargs["cvar_fraction"] = float(check_number(
+            "objective", "cvar_fraction", objective_table["cvar_fraction"], 1e-3, 1.0))
+    return TuneConfig(run=run, settings=TuneSettings(**kwargs),
+                      objective=Objective(**obj_kwargs))
+
+
+def load_tune_config(path) -> TuneConfig:
+    table = load_config(path)
+    try:
+        config = tune_config_from_dict(table)
+    except ConfigError as e:
+        raise ConfigError(f"{path}: {e}") from None
+    return dataclasses.replace(config, source=table)
+
+
+# ---------------------------------------------------------------------------------------
+# The objective as a function of the unconstrained gains
+
+
+def _train_params(config: TuneConfig) -> SimParams:
+    ctrl = config.run.params.controller
+    return config.run.params.replace(controller=ctrl.replace(mode="smooth"))
+
+
+def _eval_params(config: TuneConfig) -> SimParams:
+    ctrl = config.run.params.controller
+    return config.run.params.replace(controller=ctrl.replace(mode=config.settings.eval_mode))
+
+
+def _with_gains(params: SimParams, z, names) -> SimParams:
+    sliding = gain_map.from_unconstrained(z, params.controller.sliding, names)
+    return params.replace(controller=params.controller.replace(sliding=sliding))
+
+
+def make_objective(config: TuneConfig, params: SimParams, sim: SimConfig):
+    """f(z, scenarios) -> (objective, (per-scenario costs, metrics)), jittable."""
+    names = config.settings.gains
+    lookahead = params.planner.lookahead
+
+    def f(z, scenarios):
+        m = simulate(_with_gains(params, z, names), scenarios, sim).metrics
+        costs = scenario_costs(config.objective, m, start_distance(scenarios, lookahead))
+        return aggregate(config.objective, costs), (costs, m)
+
+    return f
+
+
+def training_sim(config: TuneConfig) -> SimConfig:
+    return dataclasses.replace(config.run.sim, remat=True, record=False)
+
+
+def eval_sim(config: TuneConfig) -> SimConfig:
+    return dataclasses.replace(config.run.sim, remat=False, record=False)
+
+
+def minibatch(config: TuneConfig, step: int):
+    """The scenarios of optimiser step ``step``: a fresh draw, seeded by (seed, step)."""
+    seed = int(np.random.SeedSequence([config.settings.seed, step]).generate_state(1)[0])
+    return generate_scenarios(dataclasses.replace(config.run.scenarios, seed=seed % 2**31))
+
+
+def held_out(config: TuneConfig):
+    """The held-out evaluation set: its own seed stream, never used for a training step."""
+    seed = int(np.random.SeedSequence([config.settings.seed, 2**31 - 1]).generate_state(1)[0])
+    return generate_scenarios(dataclasses.replace(config.run.scenarios, seed=seed % 2**31,
+                                                  count=config.settings.eval_count))
+
+
+# ---------------------------------------------------------------------------------------
+# Report
+
+
+def _group_rows(metrics, costs, scenarios, labels: str) -> list[dict]:
+    m = jax.device_get(metrics)
+    costs = np.asarray(costs)
+    if labels == "speed":
+        keys = np.round(np.asarray(scenarios.nominal_speed), 3)
+        names = {k: f"{k:g} m/s" for k in np.unique(keys)}
+    else:
+        keys = np.asarray(scenarios.ped_type)[:, 0]
+        names = {k: PEDESTRIAN_TYPES[int(k)] for k in np.unique(keys)}
+    rows = []
+    for k in np.unique(keys):
+        sel = keys == k
+        row = {labels: names[k], "count": int(sel.sum()), "objective": float(costs[sel].mean())}
+        for name in REPORT_METRICS:
+            row[name] = float(np.asarray(getattr(m, name))[sel].astype(float).mean())
+        rows.append(row)
+    return rows
+
+
+def evaluate_gains(config: TuneConfig, z, scenarios, evaluate=None) -> dict:
+    """Objective, its terms and the metrics of gains z on ``scenarios``."""
+    params = _eval_params(config)
+    evaluate = evaluate or jax.jit(make_objective(config, params, eval_sim(config)))
+    value, (costs, m) = evaluate(jnp.asarray(z), scenarios)
+    terms = objective_terms(m, start_distance(scenarios, params.planner.lookahead))
+    return {
+        "objective": float(value),
+        "terms": {k: float(jnp.mean(v)) for k, v in terms.items()},
+        "metrics": {k: float(np.asarray(getattr(m, k)).astype(float).mean()) for k in METRIC_NAMES},
+        "per_speed": _group_rows(m, costs, scenarios, "speed"),
+        "per_pedestrian": _group_rows(m, costs, scenarios, "pedestrian"),
+    }
+
+
+def format_report(before: dict, after: dict, gains_before: dict, gains_after: dict,
+                  names) -> str:
+    lines = ["gains:  " + "  ".join(f"{n} {gains_before[n]:.3g} -> {gains_after[n]:.3g}"
+                                    for n in names),
+             f"held-out objective: {before['objective']:.4f} -> {after['objective']:.4f}"]
+    keys = ("objective", "peak_force", "mean_force", "transient_time", "time_above_quasi_static",
+            "progress", "frozen_time", "hull_contact_time")
+    for group, label in (("per_speed", "speed"), ("per_pedestrian", "pedestrian")):
+        head = f"{label:<10} {'n':>4} " + " ".join(f"{k[:13]:>15}" for k in keys)
+        lines += ["", head, "-" * len(head)]
+        for b, a in zip(before[group], after[group]):
+            lines.append(f"{b[label]:<10} {b['count']:>4} " + " ".join(
+                f"{b[k]:>7.2f}→{a[k]:<7.2f}" for k in keys))
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------------------
+# The run
+
+
+def _json_source(config: TuneConfig) -> dict:
+    return json.loads(json.dumps(config.source, default=str))
+
+
+def tune(config: TuneConfig, out, resume: bool = False, progress: bool = True,
+         log=print) -> dict:
+    """Run the tuning job (see the module docstring); returns the report dict."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    s = config.settings
+    resolved = {"source": _json_source(config), "settings": dataclasses.asdict(s),
+                "objective": dataclasses.asdict(config.objective)}
+    resolved = json.loads(json.dumps(resolved))
+    config_file = out / "config.json"
+    if resume and config_file.is_file() and json.loads(config_file.read_text()) != resolved:
+        raise ValueError(f"{config_file}: the run in {out} used a different config; use a new "
+                         f"--out directory or the same config to resume")
+    config_file.write_text(json.dumps(resolved, indent=2) + "\n")
+
+    names = s.gains
+    base = config.run.params.controller.sliding
+    z0 = jnp.asarray(gain_map.to_unconstrained(base, names))
+    eval_scenarios = held_out(config)
+    evaluate = jax.jit(make_objective(config, _eval_params(config), eval_sim(config)))
+    objective = make_objective(config, _train_params(config), training_sim(config))
+    per_step = config.run.scenarios.count * (s.population if s.method == "cmaes" else 1)
+
+    if s.method == "adam":
+        optimizer = optax.chain(optax.clip_by_global_norm(s.gradient_clip),
+                                optax.adam(s.learning_rate))
+        value_and_grad = jax.jit(jax.value_and_grad(lambda z, sc: objective(z, sc)[0]))
+        state = (z0, optimizer.init(z0))
+    else:
+        import cma
+        es = cma.CMAEvolutionStrategy(np.asarray(z0, float), s.sigma,
+                                      {"popsize": s.population, "seed": s.seed + 1,
+                                       "verbose": -9})
+        population_value = jax.jit(jax.vmap(lambda z, sc: objective(z, sc)[0], (0, None)))
+        state = (z0, jnp.zeros(()))  # the mean and a placeholder; es pickled in meta
+    curves: list[dict] = []
+    first = 0
+    checkpoint = out / "checkpoint.npz"
+    if resume and checkpoint.is_file():
+        state, meta = load_checkpoint(checkpoint, state)
+        curves, first = meta["curves"], meta["step"] + 1
+        if s.method == "cmaes":
+            import pickle
+            es = pickle.loads(bytes.fromhex(meta["cmaes"]))
+
+    z_before = z0
+    before = evaluate_gains(config, z_before, eval_scenarios, evaluate)
+    if not curves:
+        curves.append({"step": 0, "rollouts": 0, "train_objective": None,
+                       "held_out_objective": before["objective"],
+                       "gains": gain_map.gains_dict(
+                           gain_map.from_unconstrained(z0, base, names)), "seconds": 0.0})
+    bar = tqdm(total=s.steps, initial=first, disable=not progress, unit="step", desc=s.method,
+               dynamic_ncols=True)
+    start = time.perf_counter() - (curves[-1]["seconds"] if curves else 0.0)
+    for step in range(first, s.steps):
+        scenarios = minibatch(config, step)
+        if s.method == "adam":
+            z, opt_state = state
+            value, grad = value_and_grad(z, scenarios)
+            if not bool(jnp.all(jnp.isfinite(grad))):
+                raise FloatingPointError(f"step {step}: non-finite gradient {np.asarray(grad)}")
+            updates, opt_state = optimizer.update(grad, opt_state, z)
+            z = optax.apply_updates(z, updates)
+            state = (z, opt_state)
+        else:
+            candidates = np.asarray(es.ask())
+            values = np.asarray(population_value(jnp.asarray(candidates, z0.dtype), scenarios))
+            es.tell(list(candidates), [float(v) for v in values])
+            value = float(values.mean())
+            state = (jnp.asarray(es.mean, z0.dtype), state[1])
+        bar.update(1)
+        bar.set_postfix(objective=f"{float(value):.4f}")
+        record = {"step": step + 1, "rollouts": (step + 1) * per_step,
+                  "train_objective": float(value), "held_out_objective": None,
+                  "gains": gain_map.gains_dict(gain_map.from_unconstrained(state[0], base, names)),
+                  "seconds": time.perf_counter() - start}
+        if (step + 1) % s.eval_every == 0 or step + 1 == s.steps:
+            record["held_out_objective"] = evaluate_gains(config, state[0], eval_scenarios,
+                                                          evaluate)["objective"]
+        curves.append(record)
+        if (step + 1) % s.checkpoint_every == 0 or step + 1 == s.steps:
+            meta = {"step": step, "curves": curves}
+            if s.method == "cmaes":
+                import pickle
+                meta["cmaes"] = pickle.dumps(es).hex()
+            save_checkpoint(checkpoint, state, meta)
+    bar.close()
+
+    z_after = state[0]
+    after = evaluate_gains(config, z_after, eval_scenarios, evaluate)
+    gains_before = gain_map.gains_dict(gain_map.from_unconstrained(z_before, base, names))
+    gains_after = gain_map.gains_dict(gain_map.from_unconstrained(z_after, base, names))
+    report = {"method": s.method, "tuned": list(names), "steps": s.steps,
+              "scenarios_per_step": config.run.scenarios.count, "rollouts": s.steps * per_step,
+              "held_out_scenarios": s.eval_count, "eval_mode": s.eval_mode,
+              "gains_before": gains_before, "gains_after": gains_after,
+              "before": before, "after": after,
+              "seconds": curves[-1]["seconds"], "device": jax.devices()[0].device_kind}
+    (out / "gains.json").write_text(json.dumps(gains_after, indent=2) + "\n")
+    (out / "report.json").write_text(json.dumps(report, indent=1) + "\n")
+    (out / "curves.json").write_text(json.dumps(curves, indent=1) + "\n")
+    plot_curves(curves, names, out / "curves.png")
+    log(format_report(before, after, gains_before, gains_after, names))
+    return report
+
+
+def plot_curves(curves: list[dict], names, path: Path) -> Path:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 3.8))
+    rollouts = [c["rollouts"] for c in curves]
+    train = [(c["rollouts"], c["train_objective"]) for c in curves if c["train_objective"] is not None]
+    held = [(c["rollouts"], c["held_out_objective"]) for c in curves
+            if c["held_out_objective"] is not None]
+    if train:
+        axes[0].plot(*zip(*train), lw=0.8, alpha=0.7, label="minibatch (training mode)")
+    axes[0].plot(*zip(*held), "o-", label="held-out")
+    axes[0].set_xlabel("scenario rollouts")
+    axes[0].set_ylabel("objective")
+    axes[0].legend()
+    for n in names:
+        values = [c["gains"][n] for c in curves]
+        first = values[0] if values[0] else 1.0
+        axes[1].plot(rollouts, [v / first for v in values], label=n)
+    axes[1].set_xlabel("scenario rollouts")
+    axes[1].set_ylabel("gain / initial gain")
+    axes[1].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

@@ -1,0 +1,187 @@
+"""The tuner: gain reparametrisation, the objective, gradients through the loop (central
+differences), the optax and CMA-ES runs, checkpoints and resume, config errors, the CLI."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from conftest import head_on_scenarios
+from jaxslide.cli import main
+from jaxslide.config import ConfigError
+from jaxslide.control.sliding_ds import GAIN_RANGES, ControllerParams, SlidingDSGains
+from jaxslide.metrics import METRIC_NAMES, Metrics
+from jaxslide.simulate import SimConfig, SimParams
+from jaxslide.tune import gains as gain_map
+from jaxslide.tune import tuner
+from jaxslide.tune.objective import (TERMS, Objective, ObjectiveWeights, aggregate,
+                                     objective_terms, scenario_costs)
+
+#: Central differences in float64 against jax.grad of the objective (smooth mode).
+FD_RTOL = 2e-3
+FD_STEP = 1e-4
+TINY = {"scenarios": {"count": 6, "seed": 1}, "simulation": {"horizon": 1.5},
+        "tune": {"steps": 3, "eval_count": 6, "eval_every": 1, "checkpoint_every": 1,
+                 "learning_rate": 0.2}}
+
+
+def test_reparametrisation_stays_in_range_and_round_trips():
+    names = gain_map.TUNABLE
+    base = SlidingDSGains()
+    z = gain_map.to_unconstrained(base, names)
+    back = gain_map.from_unconstrained(jnp.asarray(z), base, names)
+    for n in names:
+        lo, hi = (float(b) for b in gain_map.bounds(n, base.activation_force))
+        expected = np.clip(getattr(base, n), lo + gain_map.BOUND_MARGIN * (hi - lo),
+                           hi - gain_map.BOUND_MARGIN * (hi - lo))
+        assert abs(float(getattr(back, n)) - expected) < 1e-4 * (hi - lo), n
+    for extreme in (-60.0, 60.0):
+        for tuned in (names, gain_map.DEFAULT_TUNED):
+            g = gain_map.from_unconstrained(jnp.full(len(tuned), extreme), base, tuned)
+            for n in names:
+                lo, hi = GAIN_RANGES[n]
+                assert lo <= float(getattr(g, n)) <= hi, (n, extreme)
+            assert float(g.release_force) <= float(g.activation_force)
+            # The force limit stays above the activation force.
+            assert float(g.force_limit) >= float(g.activation_force) + gain_map.FORCE_MARGIN - 1e-4
+    jac = jax.jacfwd(lambda z: jnp.stack([getattr(gain_map.from_unconstrained(
+        z, base, names), n) for n in names]))(jnp.asarray(z))
+    assert np.all(np.isfinite(np.asarray(jac))) and np.all(np.diag(np.asarray(jac)) > 0)
+    with pytest.raises(ValueError, match="distinct names"):
+        gain_map.check_tuned(["virtual_mass", "virtual_mass"])
+    with pytest.raises(ValueError, match="distinct names"):
+        gain_map.check_tuned(["release_force"])
+
+
+def _metrics(**values):
+    n = 4
+    fields = {k: jnp.zeros(n) for k in METRIC_NAMES}
+    fields.update({k: jnp.asarray(v, jnp.float32) for k, v in values.items()})
+    return Metrics(**fields)
+
+
+def test_objective_terms_by_hand_and_cvar():
+    m = _metrics(soft_time_above_quasi_static=[0.5, 0, 0, 0],
+                 impulse_above_quasi_static=[10.0, 0, 0, 0], impulse_above_transient=[5.0, 0, 0, 0],
+                 peak_force=[260.0, 130.0, 0, 0], force_error=[3.0, 0, 0, 0],
+                 std_force=[4.0, 0, 0, 0], soft_out_of_band_time=[0, 2.0, 0, 0],
+                 progress=[4.0, 2.0, 0, 4.0], soft_frozen_time=[0, 0, 3.0, 0],
+                 hull_impulse=[0, 0, 0, 5.0], bystander_impulse=[0, 0, 0, 5.0])
+    terms = {k: np.asarray(v) for k, v in objective_terms(m, 4.0).items()}
+    assert set(terms) == set(TERMS)
+    np.testing.assert_allclose(terms["time_above_limit"], [0.5, 0, 0, 0])
+    np.testing.assert_allclose(terms["impulse_above_limit"], [1.5, 0, 0, 0])
+    np.testing.assert_allclose(terms["peak_force"], [1.0, 0.5, 0, 0])
+    np.testing.assert_allclose(terms["force_tracking"][0], np.sqrt(25 + 1) / 20, rtol=1e-6)
+    np.testing.assert_allclose(terms["transient_time"], [0, 2.0, 0, 0])
+    np.testing.assert_allclose(terms["progress"], [0, 0.5, 1.0, 0])
+    np.testing.assert_allclose(terms["frozen_time"], [0, 0, 3.0, 0])
+    np.testing.assert_allclose(terms["secondary_collisions"], [0, 0, 0, 1.0])
+    only_progress = Objective(ObjectiveWeights(**{k: 0.0 for k in TERMS if k != "progress"}))
+    costs = np.asarray(scenario_costs(only_progress, m, 4.0))
+    np.testing.assert_allclose(costs, 5.0 * terms["progress"])
+    c = jnp.asarray([1.0, 5.0, 2.0, 9.0, 3.0, 0.0, 4.0, 8.0, 7.0, 6.0])
+    assert float(aggregate(Objective(), c)) == pytest.approx(4.5)
+    assert float(aggregate(Objective(risk="cvar", cvar_fraction=0.2), c)) == pytest.approx(8.5)
+    assert float(aggregate(Objective(risk="cvar", cvar_fraction=0.01), c)) == pytest.approx(9.0)
+    with pytest.raises(ValueError, match="risk"):
+        Objective(risk="max")
+
+
+def test_objective_gradient_matches_central_differences():
+    """d objective / d z through the whole loop (smooth mode, float64), every tuned gain
+    informative (non-zero) at the paper's gains, on head-on collisions."""
+    with jax.enable_x64(True):
+        config = tuner.tune_config_from_dict({"simulation": {"horizon": 2.0}})
+        scenarios = jax.tree_util.tree_map(
+            lambda x: jnp.asarray(x, jnp.float64) if jnp.issubdtype(x.dtype, jnp.floating) else x,
+            head_on_scenarios([0.75, 1.0], approach_time=0.3))
+        params = tuner._train_params(config)
+        params = jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float64), params)
+        f = jax.jit(lambda z: tuner.make_objective(config, params, tuner.training_sim(config))(
+            z, scenarios)[0])
+        z = jnp.asarray(gain_map.to_unconstrained(SlidingDSGains(), config.settings.gains))
+        g = np.asarray(jax.grad(f)(z))
+        assert np.all(np.isfinite(g))
+        for i, name in enumerate(config.settings.gains):
+            e = np.zeros_like(g)
+            e[i] = FD_STEP
+            fd = (float(f(z + e)) - float(f(z - e))) / (2 * FD_STEP)
+            assert abs(g[i]) > 1e-4, name
+            assert abs(fd - g[i]) <= FD_RTOL * max(abs(fd), abs(g[i])) + 1e-6, (name, fd, g[i])
+
+
+def test_tune_runs_writes_outputs_and_resumes(tmp_path, monkeypatch):
+    config = tuner.tune_config_from_dict(TINY)
+    straight = tmp_path / "straight"
+    report = tuner.tune(config, straight, progress=False, log=lambda *_: None)
+    for name in ("gains.json", "report.json", "curves.json", "curves.png", "config.json",
+                 "checkpoint.npz"):
+        assert (straight / name).is_file(), name
+    gains = json.loads((straight / "gains.json").read_text())
+    assert set(gains) == set(GAIN_RANGES)
+    for n, v in gains.items():
+        assert GAIN_RANGES[n][0] <= v <= GAIN_RANGES[n][1]
+    assert any(gains[n] != getattr(SlidingDSGains(), n) for n in config.settings.gains)
+    curves = json.loads((straight / "curves.json").read_text())
+    assert [c["rollouts"] for c in curves] == [0, 6, 12, 18]
+    assert all(c["held_out_objective"] is not None for c in curves)
+    assert report["before"]["per_speed"] and report["after"]["per_pedestrian"]
+    assert set(report["after"]["terms"]) == set(TERMS)
+
+    interrupted = tmp_path / "interrupted"
+    real_save = tuner.save_checkpoint
+    calls = []
+
+    def save_then_crash(*args, **kwargs):
+        real_save(*args, **kwargs)
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt  # the job is killed after step 2's checkpoint
+
+    monkeypatch.setattr(tuner, "save_checkpoint", save_then_crash)
+    with pytest.raises(KeyboardInterrupt):
+        tuner.tune(config, interrupted, progress=False, log=lambda *_: None)
+    monkeypatch.setattr(tuner, "save_checkpoint", real_save)
+    tuner.tune(config, interrupted, resume=True, progress=False, log=lambda *_: None)
+    assert json.loads((interrupted / "gains.json").read_text()) == gains
+
+
+def test_cmaes_baseline_runs_on_the_same_objective(tmp_path):
+    config = tuner.tune_config_from_dict(
+        {**TINY, "tune": {**TINY["tune"], "method": "cmaes", "population": 4, "steps": 2}})
+    report = tuner.tune(config, tmp_path, progress=False, log=lambda *_: None)
+    assert report["rollouts"] == 2 * 4 * 6
+    curves = json.loads((tmp_path / "curves.json").read_text())
+    assert [c["rollouts"] for c in curves] == [0, 24, 48]
+    for n, v in report["gains_after"].items():
+        assert GAIN_RANGES[n][0] <= v <= GAIN_RANGES[n][1]
+
+
+def test_tune_config_errors():
+    cases = [
+        ({"tune": {"method": "sgd"}}, "tune.method"),
+        ({"tune": {"gains": ["virtual_mass", "nope"]}}, "distinct names"),
+        ({"tune": {"steps": 0}}, "tune.steps = 0"),
+        ({"tune": {"stepz": 3}}, "unknown field"),
+        ({"objective": {"risk": "worst"}}, "objective.risk"),
+        ({"objective": {"weights": {"progres": 1.0}}}, "unknown field"),
+        ({"objective": {"weights": {"progress": -1.0}}}, "objective.weights.progress"),
+        ({"controller": {"kind": "freeze"}}, "tunes the sliding_ds gains"),
+    ]
+    for table, message in cases:
+        with pytest.raises(ConfigError, match=message):
+            tuner.tune_config_from_dict(table)
+
+
+def test_cli_tune(tmp_path, capsys):
+    path = tmp_path / "tune.toml"
+    path.write_text('[scenarios]\ncount = 4\n[simulation]\nhorizon = 1.0\n'
+                    '[tune]\nsteps = 1\neval_count = 4\n')
+    assert main(["tune", "--config", str(path), "--out", str(tmp_path / "out"),
+                 "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    assert "held-out objective" in out and "gains.json" in out
+    assert main(["tune", "--config", str(tmp_path / "absent.toml"), "--out", str(tmp_path)]) == 2
