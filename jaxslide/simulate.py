@@ -15,6 +15,10 @@ the physics sub-steps are unrolled. None of this changes the model: the results 
 of a plain ``vmap`` over the batch up to float rounding (XLA:CPU rounding already depends on
 the batch size; with sub-steps rolled, i.e. with remat, the results equal a plain ``vmap`` at
 the sub-batch size bit for bit in our checks).
+
+Several devices: the batch is split over the ``"scenarios"`` axis of a device mesh
+(``jax.shard_map``; :mod:`jaxslide.sharding`), each device running the code above,
+sub-batches included, on its own N / D scenarios; with one device nothing changes.
 """
 
 from __future__ import annotations
@@ -24,7 +28,9 @@ import functools
 
 import jax
 import jax.numpy as jnp
+from jax.sharding import PartitionSpec
 
+from jaxslide import sharding
 from jaxslide.control.estimator import check_estimator_weights, get_estimator
 from jaxslide.control.planner import LinearDS, nominal_command
 from jaxslide.control.sliding_ds import ControllerParams, controller_step, init_controller_state
@@ -223,27 +229,62 @@ def _sub_batch_size(n: int, n_pedestrians: int) -> int:
     return -(-n // count)
 
 
-@functools.partial(jax.jit, static_argnames=("config",))
-def simulate(params: SimParams, scenarios: Scenarios, config: SimConfig = SimConfig()) -> SimResult:
-    """Run every scenario of the batch (leading axis N) under the same parameters.
+def _pad_batch(tree, size: int):
+    """(N, ...) leaves -> (size, ...), size >= N; the padding repeats scenario 0."""
+    def pad(x):
+        extra = size - x.shape[0]
+        if not extra:
+            return x
+        return jnp.concatenate([x, jnp.broadcast_to(x[:1], (extra,) + x.shape[1:])], 0)
 
-    Returns :class:`SimResult` whose metrics have shape (N,) and, with ``config.record``,
-    trajectories of shape (N, T, ...).
-    """
-    check_estimator_weights(config.estimator, params.estimator)
+    return jax.tree_util.tree_map(pad, tree)
+
+
+def _simulate_on_device(params: SimParams, scenarios: Scenarios, config: SimConfig) -> SimResult:
+    """The batch (or one device's part of it) on one device: a ``vmap`` over the scenarios,
+    on the CPU in sequential sub-batches (``lax.map``; see :data:`CPU_MAX_REDUCE_ELEMENTS`)."""
     run = jax.vmap(rollout, in_axes=(None, 0, None))
     n = scenarios.nominal_speed.shape[0]
     size = _sub_batch_size(n, scenarios.ped_position.shape[1])
     if size >= n:
         return run(params, scenarios, config)
     count = -(-n // size)
-    pad = count * size - n
-
-    def split(x):  # (N, ...) -> (count, size, ...); the padding repeats scenario 0
-        if pad:
-            x = jnp.concatenate([x, jnp.broadcast_to(x[:1], (pad,) + x.shape[1:])], 0)
-        return x.reshape((count, size) + x.shape[1:])
-
-    out = jax.lax.map(lambda sub: run(params, sub, config),
-                      jax.tree_util.tree_map(split, scenarios))
+    subs = jax.tree_util.tree_map(lambda x: x.reshape((count, size) + x.shape[1:]),
+                                  _pad_batch(scenarios, count * size))
+    out = jax.lax.map(lambda sub: run(params, sub, config), subs)
     return jax.tree_util.tree_map(lambda x: x.reshape((count * size,) + x.shape[2:])[:n], out)
+
+
+@functools.partial(jax.jit, static_argnames=("config",))
+def simulate(params: SimParams, scenarios: Scenarios, config: SimConfig = SimConfig()) -> SimResult:
+    """Run every scenario of the batch (leading axis N) under the same parameters.
+
+    Returns :class:`SimResult` whose metrics have shape (N,) and, with ``config.record``,
+    trajectories of shape (N, T, ...).
+
+    With several devices the batch is split over the ``"scenarios"`` axis of
+    :func:`jaxslide.sharding.simulation_mesh` (``shard_map``): each device runs its N / D
+    scenarios with the one-device code, sub-batches included, and the results keep the
+    batch's sharding. N not a multiple of D is padded with copies of scenario 0 and cut back
+    (see :mod:`jaxslide.sharding`). Per scenario the results are those of one device up to
+    float rounding (which depends on the batch size, as with the CPU sub-batches).
+    """
+    check_estimator_weights(config.estimator, params.estimator)
+    mesh = sharding.simulation_mesh()
+    devices = sharding.batch_devices(mesh)
+    if devices == 1:
+        return _simulate_on_device(params, scenarios, config)
+    n = scenarios.nominal_speed.shape[0]
+    padded = -(-n // devices) * devices
+    batch = PartitionSpec(sharding.BATCH_AXIS)
+    # Parameters replicated (shard_map's transpose sums their gradient over the devices);
+    # scenarios and results split along N. check_vma=False: the loops' initial carries
+    # (zeros) are the same on every device and their updates are not, which the
+    # device-variance typing would reject without a pcast in every model's initial state.
+    per_device = jax.shard_map(functools.partial(_simulate_on_device, config=config),
+                               mesh=mesh, in_specs=(PartitionSpec(), batch), out_specs=batch,
+                               check_vma=False)
+    out = per_device(params, _pad_batch(scenarios, padded))
+    if padded == n:
+        return out
+    return jax.tree_util.tree_map(lambda x: x[:n], out)

@@ -44,6 +44,7 @@ from jaxslide.checkpoint import load_checkpoint, save_checkpoint
 from jaxslide.config import RunConfig, run_config_from_dict
 from jaxslide.metrics import METRIC_NAMES
 from jaxslide.model.scenarios import PEDESTRIAN_TYPES, generate_scenarios, load_config
+from jaxslide.sharding import shard_scenarios
 from jaxslide.simulate import SimConfig, SimParams, simulate
 from jaxslide.tune import gains as gain_map
 from jaxslide.tune.objective import (TERMS, Objective, ObjectiveWeights, aggregate,
@@ -197,14 +198,17 @@ def eval_sim(config: TuneConfig) -> SimConfig:
 def minibatch(config: TuneConfig, step: int):
     """The scenarios of optimiser step ``step``: a fresh draw, seeded by (seed, step)."""
     seed = int(np.random.SeedSequence([config.settings.seed, step]).generate_state(1)[0])
-    return generate_scenarios(dataclasses.replace(config.run.scenarios, seed=seed % 2**31))
+    # Sharding: the batch split over the devices (a no-op on one device; jaxslide/sharding.py).
+    return shard_scenarios(generate_scenarios(dataclasses.replace(config.run.scenarios,
+                                                                  seed=seed % 2**31)))
 
 
 def held_out(config: TuneConfig):
     """The held-out evaluation set: its own seed stream, never used for a training step."""
     seed = int(np.random.SeedSequence([config.settings.seed, 2**31 - 1]).generate_state(1)[0])
-    return generate_scenarios(dataclasses.replace(config.run.scenarios, seed=seed % 2**31,
-                                                  count=config.settings.eval_count))
+    # Sharding: the batch split over the devices (a no-op on one device; jaxslide/sharding.py).
+    return shard_scenarios(generate_scenarios(dataclasses.replace(
+        config.run.scenarios, seed=seed % 2**31, count=config.settings.eval_count)))
 
 
 # ---------------------------------------------------------------------------------------
