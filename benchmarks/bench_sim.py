@@ -10,6 +10,7 @@ Python loop.
     python benchmarks/bench_sim.py                       # batches 1, 64, 1024, 4096; 2 s
     python benchmarks/bench_sim.py --json results/bench_sim.json
     python benchmarks/bench_sim.py --quick               # smoke run: batches 1, 64; 0.5 s
+    python benchmarks/bench_sim.py --devices 2           # each batch split over 2 devices
 
 Timing: each function is compiled ahead of time (``lower().compile()``, timed as the compile
 time), called once to warm up, then called ``--repeats`` times with
@@ -35,6 +36,23 @@ import sys
 import time
 from pathlib import Path
 
+
+def _requested_devices(argv) -> int:
+    """``--devices N`` read before jax starts: the CPU device count must be set first."""
+    for i, a in enumerate(argv):
+        if a == "--devices" and i + 1 < len(argv):
+            return int(argv[i + 1])
+        if a.startswith("--devices="):
+            return int(a.split("=", 1)[1])
+    return 1
+
+
+if _requested_devices(sys.argv) > 1 and "host_platform_device_count" not in os.environ.get(
+        "XLA_FLAGS", ""):
+    # Split the host CPU into N XLA devices (ignored by GPU backends).
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_"
+                               f"device_count={_requested_devices(sys.argv)}").strip()
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -43,6 +61,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from jaxslide.control.sliding_ds import ControllerParams  # noqa: E402
 from jaxslide.model.scenarios import ScenarioConfig, generate_scenarios  # noqa: E402
+from jaxslide.sharding import batch_mesh, shard_scenarios  # noqa: E402
 from jaxslide.simulate import SimConfig, SimParams, rollout, simulate  # noqa: E402
 
 DEFAULT_BATCHES = (1, 64, 1024, 4096)
@@ -183,7 +202,7 @@ def run(args) -> dict:
 
     results = []
     for b in batches:
-        scen = jax.block_until_ready(scen_all.take(slice(0, b)))
+        scen = jax.block_until_ready(shard_scenarios(scen_all.take(slice(0, b)), args.mesh))
         row = {"batch": b}
         compiled, row["compile_s"] = compile_timed(forward, fwd_params, scen)
         row["forward_temp_mb"] = temp_memory_mb(compiled)
@@ -309,7 +328,15 @@ def parse_args(argv=None):
     ap.add_argument("--quick", action="store_true",
                     help="smoke run: batches 1,64, horizon 0.5 s, 2 repeats, 8 baseline scenarios")
     ap.add_argument("--json", type=Path, default=None, help="write the results to this file")
+    ap.add_argument("--devices", type=int, default=1,
+                    help="split each batch over this many devices (on the CPU: XLA host "
+                         "devices, one per core; default 1)")
     args = ap.parse_args(argv)
+    if not 1 <= args.devices <= len(jax.devices()):
+        ap.error(f"--devices {args.devices}: this process has {len(jax.devices())} device(s)"
+                 f" (on the CPU pass --devices on the command line so it is set before jax "
+                 f"starts)")
+    args.mesh = batch_mesh(jax.devices()[:args.devices])
     q = args.quick
     if args.batches is None:
         args.batches = list(QUICK_BATCHES if q else DEFAULT_BATCHES)
@@ -333,7 +360,9 @@ def main(argv=None) -> dict:
           f"forward mode {args.forward_mode}, gradient smooth (remat={args.remat}); "
           f"throughput in scenario-control-steps/s; peak memory: {memory_source()}")
     print(_HEADER, flush=True)
-    report = run(args)
+    with jax.set_mesh(args.mesh):
+        report = run(args)
+    report["config"]["mesh_devices"] = args.devices
     b = report["baseline"]
     print(f"baseline (Python loop over {b['scenarios']} jitted single-scenario rollouts): "
           f"{report['baseline_steps_per_s']:.3e} steps/s ({b['per_scenario_ms']:.2f} ms/scenario)")

@@ -71,3 +71,21 @@ def test_bench_tune_quick_writes_the_json(tmp_path):
         best = [p["best_held_out"] for p in run["curve"]]
         assert best == sorted(best, reverse=True)  # best-so-far never increases
     assert row["cmaes"]["rollouts"] == 1 * 4 * 4 and row["adam"]["rollouts"] == 2 * 4
+
+
+def test_bench_sim_splits_batches_over_two_cpu_devices(tmp_path):
+    out = tmp_path / "bench2.json"
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    env.pop("XLA_FLAGS", None)
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks" / "bench_sim.py"), "--quick", "--no-grad",
+         "--devices", "2", "--json", str(out)],
+        cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    report = json.loads(out.read_text())
+    assert report["config"]["mesh_devices"] == 2
+    assert all(r["forward_steps_per_s"] > 0 for r in report["results"])
+    bad = subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks" / "bench_sim.py"), "--quick", "--devices", "0"],
+        cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
+    assert bad.returncode != 0 and "--devices 0" in bad.stderr
