@@ -26,7 +26,6 @@ Only numpy and jax are needed.
 from __future__ import annotations
 
 import argparse
-import functools
 import json
 import os
 import platform

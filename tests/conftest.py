@@ -1,5 +1,8 @@
 """Shared fixtures: small scenario batches and tolerances."""
 
+import os
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -24,3 +27,9 @@ def head_on_scenarios(speeds, angle=np.pi / 6, approach_time=0.3, behaviour="sta
 @pytest.fixture
 def rng():
     return np.random.default_rng(1234)
+
+
+def reference_dir() -> Path:
+    """The paper's published models: ``$JAXSLIDE_REFERENCE`` or ``../shared/reference``."""
+    env = os.environ.get("JAXSLIDE_REFERENCE")
+    return Path(env) if env else Path(__file__).parents[1].parent / "shared" / "reference"

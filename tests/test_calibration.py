@@ -335,7 +335,6 @@ def test_lag_visible_in_impulses(small):
     the lag (τ = 0) the same pulse reads the quasi-static value with no delay."""
     config, data = small
     test, s = data["test_impulse"], config.sensor
-    gamma_centre = cal.grid_angles(config)[config.angle_count // 2]
     rows = np.isin(test.sequence, np.flatnonzero(test.point[:, 0] == config.angle_count // 2))
     applied, measured = test.applied[rows, 1], test.measured[rows, 1]
     corr = [np.dot(applied[: applied.size - k], measured[k:]) for k in range(6)]

@@ -8,14 +8,13 @@ direct formula reaches ~1.2e-7 (≈ ε) of it; the matmul expansion of ‖a − 
 :func:`svr.svr_predict` ~5e-6 (≈ 3 mN on F_x), the price of being ~15× faster.
 """
 
-import os
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from conftest import reference_dir  # noqa: E402
 from jaxslide.estimation import svr
 
 FLOAT32_TOLERANCE = 2e-5
@@ -23,11 +22,6 @@ FLOAT64_TOLERANCE = 1e-12
 #: svr_predict against sklearn's NuSVR.predict (both float64), relative to max(|y|, 1).
 SKLEARN_TOLERANCE = 1e-10
 PREFIX = "qolo_bumper_svr"
-
-
-def reference_dir() -> Path:
-    env = os.environ.get("JAXSLIDE_REFERENCE")
-    return Path(env) if env else Path(__file__).parents[1].parent / "shared" / "reference"
 
 
 @pytest.fixture(scope="module")

@@ -7,7 +7,6 @@ same float32 maths in a different order (XNNPACK fuses and reorders the dot prod
 the measured gap is about 2e-5 of max(|F|, 1).
 """
 
-import os
 import struct
 from pathlib import Path
 
@@ -19,6 +18,7 @@ tflite = pytest.importorskip("tflite", reason="the `tflite` flatbuffer parser is
 litert = pytest.importorskip("ai_edge_litert.interpreter",
                              reason="the LiteRT interpreter (ai-edge-litert) is not installed")
 
+from conftest import reference_dir  # noqa: E402
 from jaxslide.estimation import lstm, tflite_import  # noqa: E402
 
 RELATIVE_TOLERANCE = 1e-4
@@ -26,11 +26,6 @@ RELATIVE_TOLERANCE = 1e-4
 ZERO_WINDOW_OUTPUT = (0.14901, 0.38629, -0.02719)
 ZERO_WINDOW_TOLERANCE = 1e-5
 FILE_NAME = "qolo_bumper_lstm.tflite"
-
-
-def reference_dir() -> Path:
-    env = os.environ.get("JAXSLIDE_REFERENCE")
-    return Path(env) if env else Path(__file__).parents[1].parent / "shared" / "reference"
 
 
 @pytest.fixture(scope="module")

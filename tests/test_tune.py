@@ -11,9 +11,8 @@ import pytest
 from conftest import head_on_scenarios
 from jaxslide.cli import main
 from jaxslide.config import ConfigError
-from jaxslide.control.sliding_ds import GAIN_RANGES, ControllerParams, SlidingDSGains
+from jaxslide.control.sliding_ds import GAIN_RANGES, SlidingDSGains
 from jaxslide.metrics import METRIC_NAMES, Metrics
-from jaxslide.simulate import SimConfig, SimParams
 from jaxslide.tune import gains as gain_map
 from jaxslide.tune import tuner
 from jaxslide.tune.objective import (TERMS, Objective, ObjectiveWeights, aggregate,
