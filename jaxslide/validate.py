@@ -4,6 +4,9 @@ allowed range or choices (STYLE.md rule 4)."""
 from __future__ import annotations
 
 import math
+import zipfile
+
+import numpy as np
 
 
 class ConfigError(ValueError):
@@ -26,6 +29,19 @@ def check_number(section, name, value, lo, hi, integer=False):
     if not lo <= value <= hi:
         raise ConfigError(f"{section}.{name} = {value} is outside the allowed range [{lo}, {hi}]")
     return value
+
+
+def check_numbers(section, table, ranges):
+    """Every field of ``table`` checked against ``ranges``: name → (lo, hi, integer);
+    unknown fields are errors. Returns the values, floats where not integer."""
+    check_unknown(section, table, ranges)
+    out = {}
+    for name, value in table.items():
+        lo, hi, integer = ranges[name]
+        out[name] = check_number(section, name, value, lo, hi, integer=integer)
+        if not integer:
+            out[name] = float(out[name])
+    return out
 
 
 def check_choice(section, name, value, allowed):
@@ -62,3 +78,13 @@ def check_weights(section, name, weights, n):
         check_number(section, f"{name}[{i}]", w, 0.0, 1e6)
     if sum(weights) <= 0:
         raise ConfigError(f"{section}.{name}: weights must not all be zero")
+
+
+def read_npz(path, what: str, error: type = ValueError) -> dict:
+    """Every array of the ``.npz`` file ``path`` (no pickles). A file that cannot be read —
+    not a zip, truncated, corrupted — raises ``error`` naming the file as ``not {what}``."""
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            return {k: data[k] for k in data.files}
+    except (ValueError, OSError, EOFError, zipfile.BadZipFile) as e:
+        raise error(f"{path}: not {what}: {e}") from None

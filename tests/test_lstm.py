@@ -88,6 +88,10 @@ def test_weights_round_trip_and_errors(tmp_path):
     (tmp_path / "junk.npz").write_bytes(b"not a zip file")
     with pytest.raises(ValueError, match="not a jaxslide LSTM weights file"):
         lstm.load_weights(tmp_path / "junk.npz")
+    data = path.read_bytes()
+    (tmp_path / "truncated.npz").write_bytes(data[: len(data) // 2])
+    with pytest.raises(ValueError, match="truncated.npz: not a jaxslide LSTM weights file"):
+        lstm.load_weights(tmp_path / "truncated.npz")
     with pytest.raises(FileNotFoundError):
         lstm.load_weights(tmp_path / "absent.npz")
 

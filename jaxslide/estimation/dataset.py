@@ -35,6 +35,8 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from jaxslide.validate import read_npz
+
 #: ``format`` and ``version`` of a calibration ``.npz`` file.
 DATASET_FORMAT = "jaxslide-calibration"
 DATASET_VERSION = 1
@@ -157,11 +159,7 @@ def load_dataset(path: str | Path) -> tuple[CalibrationData, dict[str, Any]]:
     path = Path(path)
     if not path.is_file():
         raise DatasetError(f"calibration file not found: {path}")
-    try:
-        with np.load(path, allow_pickle=False) as f:
-            contents = {k: f[k] for k in f.files}
-    except (ValueError, OSError, EOFError) as e:
-        raise DatasetError(f"{path}: not a readable .npz file ({e})") from None
+    contents = read_npz(path, "a readable .npz file", DatasetError)
     for key in ("format", "version"):
         if key not in contents:
             raise DatasetError(f"{path}: missing key {key!r}; a calibration file has "

@@ -49,6 +49,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxslide.pytree import pytree_dataclass
+from jaxslide.validate import read_npz
 
 #: Samples per window and channels per sample (the published model's [1, 36] input).
 WINDOW = 6
@@ -236,11 +237,7 @@ def load_weights(path) -> LSTMWeights:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"LSTM weights file {path} does not exist")
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            arrays = {k: data[k] for k in data.files}
-    except (ValueError, OSError) as e:
-        raise ValueError(f"{path}: not a jaxslide LSTM weights file (.npz): {e}") from None
+    arrays = read_npz(path, "a jaxslide LSTM weights file (.npz)")
     fmt = str(arrays.get("format", ""))
     if fmt != FORMAT:
         raise ValueError(f"{path}: format is {fmt!r}, expected {FORMAT!r}")

@@ -43,6 +43,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxslide.pytree import pytree_dataclass
+from jaxslide.validate import read_npz
 
 #: Indices into a raw 6-channel sample (F_x, F_y, F_z, M_x, M_y, M_z) of the SVR inputs.
 SVR_INPUTS = (0, 1, 3, 4, 5)
@@ -190,11 +191,7 @@ def load_svr_model(path) -> SVRModel:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"SVR model file {path} does not exist")
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            arrays = {k: data[k] for k in data.files}
-    except (ValueError, OSError, EOFError) as e:
-        raise ValueError(f"{path}: not an SVR model file (.npz): {e}") from None
+    arrays = read_npz(path, "an SVR model file (.npz)")
     return validate_svr_model(arrays, where=str(path))
 
 

@@ -45,7 +45,7 @@ from tqdm import tqdm
 from jaxslide.checkpoint import load_checkpoint, save_checkpoint
 from jaxslide.estimation import dataset as ds
 from jaxslide.estimation import lstm
-from jaxslide.validate import ConfigError, check_number, check_unknown
+from jaxslide.validate import ConfigError, check_number, check_numbers, check_unknown
 
 DATA_SOURCES = ("calibration", "directory", "matlab")
 TRAINING_RANGES = {
@@ -126,17 +126,6 @@ class EstimatorTrainConfig:
         return json.loads(json.dumps(table))  # JSON types: compares equal to a re-read file
 
 
-def _numbers(section, table, ranges):
-    check_unknown(section, table, ranges)
-    out = {}
-    for name, value in table.items():
-        lo, hi, integer = ranges[name]
-        out[name] = check_number(section, name, value, lo, hi, integer=integer)
-        if not integer:
-            out[name] = float(out[name])
-    return out
-
-
 def train_config_from_dict(table: dict, base: Path | None = None) -> EstimatorTrainConfig:
     """Validated config; relative paths are resolved against ``base`` (the config's folder)."""
     table = dict(table)
@@ -159,13 +148,13 @@ def train_config_from_dict(table: dict, base: Path | None = None) -> EstimatorTr
             if not isinstance(value, str):
                 raise ConfigError(f"data.{source}: expected a path, got {value!r}")
             path = base / value
-    training = TrainingConfig(**_numbers("training", table.get("training", {}), TRAINING_RANGES))
+    training = TrainingConfig(**check_numbers("training", table.get("training", {}), TRAINING_RANGES))
     if training.final_learning_rate > training.learning_rate:
         raise ConfigError(f"training.final_learning_rate = {training.final_learning_rate} must "
                           f"not exceed learning_rate = {training.learning_rate}")
     svr_table = dict(table.get("svr", {}))
     scales = svr_table.pop("kernel_scales", None)
-    svr_kwargs = _numbers("svr", svr_table, {**SVR_RANGES, "kernel_scales": None})
+    svr_kwargs = check_numbers("svr", svr_table, {**SVR_RANGES, "kernel_scales": None})
     if scales is not None:
         if not isinstance(scales, list) or not scales:
             raise ConfigError(f"svr.kernel_scales: expected a non-empty list of numbers in "

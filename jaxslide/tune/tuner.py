@@ -49,7 +49,8 @@ from jaxslide.simulate import SimConfig, SimParams, simulate
 from jaxslide.tune import gains as gain_map
 from jaxslide.tune.objective import (TERMS, Objective, ObjectiveWeights, aggregate,
                                      objective_terms, scenario_costs, start_distance)
-from jaxslide.validate import ConfigError, check_choice, check_number, check_unknown
+from jaxslide.validate import (ConfigError, check_choice, check_number, check_numbers,
+                               check_unknown)
 
 METHODS = ("adam", "cmaes")
 EVAL_MODES = ("exact", "smooth")
@@ -114,6 +115,7 @@ def tune_config_from_dict(table: dict[str, Any]) -> TuneConfig:
     known = [f.name for f in dataclasses.fields(TuneSettings)]
     check_unknown("tune", tune_table, known)
     kwargs: dict[str, Any] = {}
+    numbers = {}
     for name, value in tune_table.items():
         if name == "method":
             kwargs[name] = check_choice("tune", name, value, METHODS)
@@ -127,9 +129,8 @@ def tune_config_from_dict(table: dict[str, Any]) -> TuneConfig:
             except ValueError as e:
                 raise ConfigError(f"tune.{e}") from None
         else:
-            lo, hi, integer = SETTING_RANGES[name]
-            v = check_number("tune", name, value, lo, hi, integer=integer)
-            kwargs[name] = v if integer else float(v)
+            numbers[name] = value
+    kwargs.update(check_numbers("tune", numbers, SETTING_RANGES))
     weights_table = dict(objective_table.pop("weights", {}))
     check_unknown("objective", objective_table, ("risk", "cvar_fraction"))
     check_unknown("objective.weights", weights_table, TERMS)
