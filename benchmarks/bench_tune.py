@@ -41,15 +41,36 @@ def _run(config, method, steps, seed, eval_every, population, out):
                   log=lambda *_: None)
     seconds = time.perf_counter() - t0
     curves = json.loads((Path(out) / "curves.json").read_text())
-    points = [(c["rollouts"], c["held_out_objective"]) for c in curves
-              if c["held_out_objective"] is not None]
-    best, running = [], float("inf")
-    for rollouts, value in points:
-        running = min(running, value)
-        best.append({"rollouts": rollouts, "held_out": value, "best_held_out": running})
-    return {"method": method, "steps": steps, "rollouts": report["rollouts"],
+    best, running, best_gains = [], float("inf"), None
+    for c in curves:
+        if c["held_out_objective"] is None:
+            continue
+        if c["held_out_objective"] < running:
+            running, best_gains = c["held_out_objective"], c["gains"]
+        best.append({"rollouts": c["rollouts"], "held_out": c["held_out_objective"],
+                     "best_held_out": running})
+    return {"method": method, "steps": report["steps"], "rollouts": report["rollouts"],
             "seconds": seconds, "curve": best, "final_best": running,
+            "final_held_out": best[-1]["held_out"], "best_gains": best_gains,
             "gains_after": report["gains_after"]}
+
+
+def test_objective(config, gains: dict, count: int, seed: int) -> float:
+    """Objective (eval mode) of ``gains`` on an independent scenario set: ``count`` scenarios
+    from a seed stream that neither the minibatches nor the held-out set use."""
+    import numpy as np
+
+    from jaxslide.model.scenarios import generate_scenarios
+    from jaxslide.tune import gains as gain_map
+    from jaxslide.tune.tuner import evaluate_gains
+
+    names = config.settings.gains
+    base = config.run.params.controller.sliding.replace(**{n: gains[n] for n in names})
+    z = gain_map.to_unconstrained(base, names)
+    seed = int(np.random.SeedSequence([seed, 2**31 - 2]).generate_state(1)[0]) % 2**31
+    scenarios = generate_scenarios(dataclasses.replace(config.run.scenarios, seed=seed,
+                                                       count=count))
+    return evaluate_gains(config, z, scenarios)["objective"]
 
 
 def main(argv=None):
@@ -63,12 +84,15 @@ def main(argv=None):
     parser.add_argument("--count", type=int, help="override scenarios per step")
     parser.add_argument("--horizon", type=float, help="override the horizon [s]")
     parser.add_argument("--eval-count", type=int, help="override the held-out set size")
+    parser.add_argument("--test-count", type=int, default=2048,
+                        help="independent test scenarios for each method's best gains (0: none)")
     parser.add_argument("--quick", action="store_true", help="smoke run: tiny batches")
     parser.add_argument("--json", help="write the report here")
     args = parser.parse_args(argv)
     if args.quick:
         args.seeds, args.adam_steps, args.cmaes_steps, args.population = [0], 2, 1, 4
         args.count, args.horizon, args.eval_count, args.eval_every = 4, 1.0, 4, 1
+        args.test_count = 4
     config = load_tune_config(args.config)
     run = config.run
     if args.count or args.horizon:
@@ -92,6 +116,16 @@ def main(argv=None):
         row = {"seed": seed, "adam": adam, "cmaes": cmaes,
                "adam_rollouts_to_cmaes_best": reach,
                "rollout_ratio": (cmaes["rollouts"] / reach) if reach else None}
+        if args.test_count:
+            start = config.run.params.controller.sliding
+            row["test"] = {"scenarios": args.test_count, **{
+                name: test_objective(config, gains, args.test_count, seed)
+                for name, gains in (("start", {n: float(getattr(start, n))
+                                               for n in config.settings.gains}),
+                                    ("adam", adam["best_gains"]),
+                                    ("cmaes", cmaes["best_gains"]))}}
+            print(f"seed {seed}: independent test set ({args.test_count}): " + ", ".join(
+                f"{k} {v:.4f}" for k, v in row["test"].items() if k != "scenarios"), flush=True)
         seeds.append(row)
         ratio = "not reached" if reach is None else f"{row['rollout_ratio']:.1f}x"
         print(f"seed {seed}: adam best {adam['final_best']:.4f} ({adam['rollouts']} rollouts, "
@@ -105,9 +139,19 @@ def main(argv=None):
                    "horizon": config.run.sim.horizon, "held_out": config.settings.eval_count,
                    "eval_mode": config.settings.eval_mode, "population": args.population,
                    "adam_steps": args.adam_steps, "cmaes_steps": args.cmaes_steps,
-                   "tuned": list(config.settings.gains),
+                   "tuned": list(config.settings.gains), "screen": config.settings.screen,
+                   "scenario_clip": config.settings.scenario_clip,
+                   "schedule": config.settings.schedule,
+                   "temperature": float(config.run.params.controller.temperature),
+                   "test_count": args.test_count,
                    "learning_rate": config.settings.learning_rate,
                    "sigma": config.settings.sigma},
+        "definitions": {
+            "best_held_out": "the lowest held-out objective among the evaluations so far",
+            "final_best": "best_held_out at the end of the run",
+            "adam_rollouts_to_cmaes_best": "the first evaluation at which adam's best_held_out "
+                                           "is at most cmaes' final_best",
+            "test": "objective of each method's best_held_out gains on an independent set"},
         "seeds": seeds,
     }
     if args.json:

@@ -40,6 +40,12 @@ f = Σ_p on_arc_p f_p taken with the smooth arc weight:
 - ``hull_impulse``: ∫ Σ_p (1 - on_arc_p) f_p dt, force on the unsensed hull [N·s];
 - ``bystander_impulse``: ∫ Σ_{p ≥ 1} f_p dt, force on the bystanders (pedestrian 0 is the
   one the scenario aims at) [N·s].
+- ``soft_sliding_time``: ∫ c(t) dt with c = σ((f - contact_force) / w_f) σ((band - |f - F_n|)
+  / w_f), the time in contact with the force inside F_n ± band: the sliding phase [s];
+- ``soft_force_rms``: √(∫ c (f - F_n)² dt / (∫ c dt + ``SLIDING_TIME_FLOOR``)), the RMS force
+  tracking error over that phase [N]. Unlike ``force_error`` and ``std_force``, whose phase
+  starts at a discrete settle event (so that they jump where a gain change moves that event,
+  e.g. at F_n = band, where zero force enters the band), it is continuous in the gains.
 """
 
 from __future__ import annotations
@@ -95,11 +101,15 @@ class MetricState:
     episodes: jnp.ndarray  # (P,)
     hull_time: jnp.ndarray
     hull_peak: jnp.ndarray
-    soft: jnp.ndarray  # (5,) the smooth surrogates, in the order of SURROGATE_NAMES
+    soft: jnp.ndarray  # (7,) the SURROGATE_NAMES integrals, then ∫ c (f - F_n)² dt
 
 
 SURROGATE_NAMES = ("soft_time_above_quasi_static", "soft_out_of_band_time", "soft_frozen_time",
-                   "hull_impulse", "bystander_impulse")
+                   "hull_impulse", "bystander_impulse", "soft_sliding_time")
+#: Added to the soft sliding time in the RMS's denominator: bounded without contact [s].
+SLIDING_TIME_FLOOR = 0.05
+#: soft_force_rms is at least this [N] (its square root stays differentiable without contact).
+RMS_FLOOR = 1e-3
 
 
 @pytree_dataclass
@@ -132,6 +142,8 @@ class Metrics:
     soft_frozen_time: jnp.ndarray
     hull_impulse: jnp.ndarray
     bystander_impulse: jnp.ndarray
+    soft_sliding_time: jnp.ndarray
+    soft_force_rms: jnp.ndarray
 
 
 METRIC_NAMES = tuple(f.name for f in dataclasses.fields(Metrics))
@@ -146,7 +158,7 @@ def init_metric_state(point, attractor, n_pedestrians: int) -> MetricState:
         start=point, lateral=z, last_distance=jnp.linalg.norm(attractor - point),
         gap=jnp.full((n_pedestrians,), 1e3, point.dtype),
         episodes=jnp.zeros((n_pedestrians,), point.dtype), hull_time=z, hull_peak=z,
-        soft=jnp.zeros(len(SURROGATE_NAMES), point.dtype))
+        soft=jnp.zeros(len(SURROGATE_NAMES) + 1, point.dtype))
 
 
 def update_metric_state(cfg: MetricConfig, m: MetricState, *, time, dt, force_limit,
@@ -198,13 +210,16 @@ def update_metric_state(cfg: MetricConfig, m: MetricState, *, time, dt, force_li
     f_arc = jnp.sum(on_arc * ped_forces)
     error = jnp.sqrt((f_arc - force_limit) ** 2 + wf * wf)
     bystanders = jnp.arange(ped_forces.shape[0]) >= 1
+    touching_arc = jax.nn.sigmoid((f_arc - cfg.contact_force) / wf)
+    sliding = touching_arc * jax.nn.sigmoid((cfg.band - error) / wf)
     soft = m.soft + dt * jnp.stack([
         jnp.sum(jax.nn.sigmoid((ped_forces - cfg.quasi_static_limit) / wf)),
-        jax.nn.sigmoid((f_arc - cfg.contact_force) / wf)
-        * jax.nn.sigmoid((error - cfg.band) / wf),
+        touching_arc * jax.nn.sigmoid((error - cfg.band) / wf),
         (1.0 - m.arrived) * jax.nn.sigmoid((cfg.frozen_speed - jnp.abs(speed)) / wv),
         jnp.sum((1.0 - on_arc) * ped_forces),
-        jnp.sum(jnp.where(bystanders, ped_forces, 0.0))])
+        jnp.sum(jnp.where(bystanders, ped_forces, 0.0)),
+        sliding,
+        sliding * (f_arc - force_limit) ** 2])
     return MetricState(
         peak=jnp.maximum(m.peak, f), contacted=contacted, onset_time=onset_time, run=run,
         run_sum=run_sum, run_sumsq=run_sumsq, settled=settled, settle_time=settle_time,
@@ -250,4 +265,6 @@ def finalize_metrics(m: MetricState, *, horizon, dt, force_limit, attractor) -> 
         reached_goal=m.arrived > 0.5, lateral_deviation=m.lateral, frozen_time=m.frozen_time,
         secondary_collisions=jnp.maximum(total - 1.0, 0.0), hull_contact_time=m.hull_time,
         peak_hull_force=m.hull_peak,
+        soft_force_rms=jnp.sqrt(jnp.maximum(m.soft[-1] / (m.soft[-2] + SLIDING_TIME_FLOOR),
+                                            RMS_FLOOR ** 2)),
         **{name: m.soft[i] for i, name in enumerate(SURROGATE_NAMES)})

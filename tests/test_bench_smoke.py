@@ -6,6 +6,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -70,7 +72,10 @@ def test_bench_tune_quick_writes_the_json(tmp_path):
         assert run["rollouts"] > 0 and run["curve"][0]["rollouts"] == 0
         best = [p["best_held_out"] for p in run["curve"]]
         assert best == sorted(best, reverse=True)  # best-so-far never increases
-    assert row["cmaes"]["rollouts"] == 1 * 4 * 4 and row["adam"]["rollouts"] == 2 * 4
+    screened = (report["config"]["screen"] + 1) * 4  # both start from the same screen
+    assert row["cmaes"]["rollouts"] == screened + 1 * 4 * 4
+    assert row["adam"]["rollouts"] == screened + 2 * 4
+    assert all(np.isfinite(row["test"][k]) for k in ("start", "adam", "cmaes"))
 
 
 def test_bench_sim_splits_batches_over_two_cpu_devices(tmp_path):

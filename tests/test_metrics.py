@@ -4,7 +4,7 @@ recorded trajectory, with the definitions of jaxslide/metrics.py written out aga
 import numpy as np
 import jax
 
-from jaxslide.metrics import MetricConfig
+from jaxslide.metrics import RMS_FLOOR, SLIDING_TIME_FLOOR, MetricConfig
 from jaxslide.model.planar import ARC_EDGE_WIDTH, ARC_HALF_WIDTH
 from jaxslide.model.scenarios import ScenarioConfig, generate_scenarios
 from jaxslide.experiments.paper_speeds import paper_speed_scenarios
@@ -87,6 +87,10 @@ def reference_metrics(tr, i, attractor, cfg: MetricConfig, f_n=45.0, f_a=15.0, d
     out["soft_frozen_time"] = dt * np.sum(not_arrived * sig((cfg.frozen_speed - np.abs(speed)) / wv))
     out["hull_impulse"] = dt * ((1.0 - on_arc) * force).sum()
     out["bystander_impulse"] = dt * force[:, 1:].sum()
+    sliding = sig((f_arc - cfg.contact_force) / wf) * sig((cfg.band - error) / wf)
+    out["soft_sliding_time"] = dt * sliding.sum()
+    out["soft_force_rms"] = np.sqrt(max(dt * np.sum(sliding * (f_arc - f_n) ** 2)
+                                    / (out["soft_sliding_time"] + SLIDING_TIME_FLOOR), RMS_FLOOR ** 2))
     return out
 
 

@@ -132,6 +132,19 @@ def _worker() -> dict:
     out["grad_split"] = [float(x) for x in jax.tree_util.tree_leaves(g_split)]
     out["grad_plain"] = [float(x) for x in jax.tree_util.tree_leaves(g_plain)]
 
+    # The tuner's gradient: forward-mode per-scenario Jacobian, quantile clip over the batch.
+    from jaxslide.tune import gains as gain_map
+    from jaxslide.tune import tuner
+    config = tuner.tune_config_from_dict({"simulation": {"horizon": HORIZON}})
+    clipped = jax.jit(tuner.clipped_gradient(config, tuner._train_params(config),
+                                             tuner.eval_sim(config)))
+    z = jnp.asarray(gain_map.to_unconstrained(params.controller.sliding, config.settings.gains))
+    v_split, c_split = clipped(z, ss)
+    with jax.set_mesh(single):
+        v_plain, c_plain = clipped(z, sc)
+    out["clipped_split"] = [float(v_split)] + [float(x) for x in c_split]
+    out["clipped_plain"] = [float(v_plain)] + [float(x) for x in c_plain]
+
     # global_scenarios in one process: the same global batch as shard_scenarios.
     glob = sharding.global_scenarios(sc)
     out["global_same"] = all(
@@ -184,6 +197,12 @@ def test_batch_not_a_multiple_of_the_devices(two_devices):
 def test_gradient_sharded_equals_one_device(two_devices):
     split, plain = np.asarray(two_devices["grad_split"]), np.asarray(two_devices["grad_plain"])
     assert np.all(np.isfinite(split)) and np.any(plain != 0)
+    np.testing.assert_allclose(split, plain, rtol=GRAD_RTOL, atol=GRAD_ATOL)
+
+
+def test_tuner_gradient_sharded_equals_one_device(two_devices):
+    split, plain = (np.asarray(two_devices[k]) for k in ("clipped_split", "clipped_plain"))
+    assert np.all(np.isfinite(split)) and np.any(plain[1:] != 0)
     np.testing.assert_allclose(split, plain, rtol=GRAD_RTOL, atol=GRAD_ATOL)
 
 

@@ -64,8 +64,8 @@ def _metrics(**values):
 def test_objective_terms_by_hand_and_cvar():
     m = _metrics(soft_time_above_quasi_static=[0.5, 0, 0, 0],
                  impulse_above_quasi_static=[10.0, 0, 0, 0], impulse_above_transient=[5.0, 0, 0, 0],
-                 peak_force=[260.0, 130.0, 0, 0], force_error=[3.0, 0, 0, 0],
-                 std_force=[4.0, 0, 0, 0], soft_out_of_band_time=[0, 2.0, 0, 0],
+                 peak_force=[260.0, 130.0, 0, 0], soft_force_rms=[5.0, 0, 0, 0],
+                 soft_out_of_band_time=[0, 2.0, 0, 0],
                  progress=[4.0, 2.0, 0, 4.0], soft_frozen_time=[0, 0, 3.0, 0],
                  hull_impulse=[0, 0, 0, 5.0], bystander_impulse=[0, 0, 0, 5.0])
     terms = {k: np.asarray(v) for k, v in objective_terms(m, 4.0).items()}
@@ -112,8 +112,112 @@ def test_objective_gradient_matches_central_differences():
             assert abs(fd - g[i]) <= FD_RTOL * max(abs(fd), abs(g[i])) + 1e-6, (name, fd, g[i])
 
 
+def _float64(tree):
+    return jax.tree_util.tree_map(
+        lambda x: jnp.asarray(x, jnp.float64) if jnp.issubdtype(x.dtype, jnp.floating) else x,
+        tree)
+
+
+@pytest.mark.parametrize("risk", ["mean", "cvar"])
+def test_clipped_gradient_against_reverse_mode_and_a_numpy_twin(risk):
+    """Unclipped (quantile 1), the forward-mode per-scenario gradient is the objective's
+    reverse-mode gradient; clipped, it is the NumPy clip-and-average of per-scenario central
+    differences of the costs."""
+    with jax.enable_x64(True):
+        table = {"simulation": {"horizon": 2.0}, "objective": {"risk": risk,
+                                                               "cvar_fraction": 0.5}}
+        scenarios = _float64(head_on_scenarios([0.5, 0.75, 1.0, 1.25], approach_time=0.3))
+        z = jnp.asarray(gain_map.to_unconstrained(SlidingDSGains(), gain_map.DEFAULT_TUNED))
+        unclipped = tuner.tune_config_from_dict({**table, "tune": {"scenario_clip": 1.0}})
+        params = jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float64),
+                                        tuner._train_params(unclipped))
+        sim = tuner.eval_sim(unclipped)
+        value, g = jax.jit(tuner.clipped_gradient(unclipped, params, sim))(z, scenarios)
+        f = tuner.make_objective(unclipped, params, tuner.training_sim(unclipped))
+        ref_value, ref = jax.value_and_grad(lambda z: f(z, scenarios)[0])(z)
+        np.testing.assert_allclose(float(value), float(ref_value), rtol=1e-9)
+        np.testing.assert_allclose(np.asarray(g), np.asarray(ref), rtol=FD_RTOL, atol=1e-9)
+
+        quantile = 0.5
+        clipped = tuner.tune_config_from_dict({**table, "tune": {"scenario_clip": quantile}})
+        _, g = jax.jit(tuner.clipped_gradient(clipped, params, sim))(z, scenarios)
+        costs = jax.jit(lambda z: f(z, scenarios)[1][0])
+        jac = np.stack([(np.asarray(costs(z + e)) - np.asarray(costs(z - e))) / (2 * FD_STEP)
+                        for e in FD_STEP * np.eye(z.shape[0])], axis=1)  # (N, G)
+        c = np.asarray(costs(z))
+        if risk == "mean":
+            weights = np.full(c.shape, 1.0 / c.size)
+        else:  # the worst half
+            weights = np.where(c >= np.sort(c)[-2], 0.5, 0.0)
+        share = c.size * weights[:, None] * jac
+        norm = np.linalg.norm(share, axis=1)
+        limit = np.quantile(norm[weights > 0], quantile)
+        twin = (share * np.minimum(1.0, limit / np.maximum(norm, 1e-30))[:, None]).mean(0)
+        assert np.any(norm > limit * (1 + 1e-6))  # the clip is active
+        np.testing.assert_allclose(np.asarray(g), twin, rtol=FD_RTOL, atol=1e-9)
+
+
+def test_force_tracking_is_continuous_where_zero_force_enters_the_band():
+    """At F_n = band (20 N) the settle-based sliding statistics jump (zero force enters the
+    band, so separations count as settled); the soft RMS that the objective uses does not."""
+    config = tuner.tune_config_from_dict({"simulation": {"horizon": 4.0},
+                                          "scenarios": {"count": 48, "seed": 3}})
+    scenarios = tuner.held_out(config)
+    params = tuner._eval_params(config)
+
+    @jax.jit
+    def metrics(force_limit):
+        sliding = params.controller.sliding.replace(force_limit=force_limit)
+        p = params.replace(controller=params.controller.replace(sliding=sliding))
+        return tuner.simulate(p, scenarios, tuner.eval_sim(config)).metrics
+
+    below, above = metrics(jnp.float32(19.99)), metrics(jnp.float32(20.01))
+    old = lambda m: np.mean(np.sqrt(np.asarray(m.force_error) ** 2
+                                    + np.asarray(m.std_force) ** 2))
+    soft = lambda m: np.mean(np.asarray(m.soft_force_rms))
+    assert abs(old(above) - old(below)) > 1.0  # [N]: the jump this guards against
+    assert abs(soft(above) - soft(below)) < 0.05
+
+
+def test_stalled_by_hand():
+    def curves(*held):
+        return [{"held_out_objective": h} for h in held] + [{"held_out_objective": None}]
+
+    s = tuner.TuneSettings(patience=2, tolerance=0.01)
+    assert not tuner.stalled(curves(10.0, 9.0), s)  # too few evaluations
+    assert not tuner.stalled(curves(10.0, 9.0, 8.0), s)
+    assert tuner.stalled(curves(10.0, 9.95, 9.92), s)  # < 1 % in the last two
+    assert not tuner.stalled(curves(10.0, 9.95, 9.89), s)
+    assert not tuner.stalled(curves(10.0, 9.95, 9.92), tuner.TuneSettings(patience=0))
+
+
+def test_tune_stops_once_converged(tmp_path):
+    config = tuner.tune_config_from_dict(
+        {**TINY, "tune": {**TINY["tune"], "steps": 5, "patience": 1, "tolerance": 1.0}})
+    report = tuner.tune(config, tmp_path, progress=False, log=lambda *_: None)
+    assert report["converged"] and report["steps"] == 1 and report["rollouts"] == 6
+    curves = json.loads((tmp_path / "curves.json").read_text())
+    assert [c["step"] for c in curves] == [0, 1]
+
+
+def test_screen_start_picks_the_best_candidate():
+    config = tuner.tune_config_from_dict({**TINY, "tune": {**TINY["tune"], "screen": 3}})
+    z0 = jnp.asarray(gain_map.to_unconstrained(SlidingDSGains(), config.settings.gains))
+    f = tuner.make_objective(config, tuner._train_params(config), tuner.training_sim(config))
+    population_value = jax.jit(jax.vmap(lambda z, sc: f(z, sc)[0], (0, None)))
+    z, candidates, values = tuner.screen_start(config, z0, population_value)
+    assert candidates.shape == (4, 4) and values.shape == (4,)
+    np.testing.assert_array_equal(np.asarray(candidates[0]), np.asarray(z0))
+    np.testing.assert_array_equal(np.asarray(z), np.asarray(candidates[np.argmin(values)]))
+    batch = tuner.screening_batch(config)
+    for c, v in zip(candidates, values):  # each value is the objective of its candidate
+        np.testing.assert_allclose(float(f(c, batch)[0]), v, rtol=1e-5)
+    u = np.asarray(gain_map.unit(candidates[1:]))
+    assert np.all((u > 0) & (u < 1)) and len({tuple(r) for r in np.round(u, 6)}) == 3
+
+
 def test_tune_runs_writes_outputs_and_resumes(tmp_path, monkeypatch):
-    config = tuner.tune_config_from_dict(TINY)
+    config = tuner.tune_config_from_dict({**TINY, "tune": {**TINY["tune"], "screen": 2}})
     straight = tmp_path / "straight"
     report = tuner.tune(config, straight, progress=False, log=lambda *_: None)
     for name in ("gains.json", "report.json", "curves.json", "curves.png", "config.json",
@@ -125,7 +229,8 @@ def test_tune_runs_writes_outputs_and_resumes(tmp_path, monkeypatch):
         assert GAIN_RANGES[n][0] <= v <= GAIN_RANGES[n][1]
     assert any(gains[n] != getattr(SlidingDSGains(), n) for n in config.settings.gains)
     curves = json.loads((straight / "curves.json").read_text())
-    assert [c["rollouts"] for c in curves] == [0, 6, 12, 18]
+    assert [c["rollouts"] for c in curves] == [0, 18, 24, 30, 36]  # screening: 3 × 6
+    assert curves[1]["screened"] and report["rollouts"] == 36
     assert all(c["held_out_objective"] is not None for c in curves)
     assert report["before"]["per_speed"] and report["after"]["per_pedestrian"]
     assert set(report["after"]["terms"]) == set(TERMS)
@@ -169,6 +274,9 @@ def test_tune_config_errors():
         ({"objective": {"weights": {"progres": 1.0}}}, "unknown field"),
         ({"objective": {"weights": {"progress": -1.0}}}, "objective.weights.progress"),
         ({"controller": {"kind": "freeze"}}, "tunes the sliding_ds gains"),
+        ({"tune": {"schedule": "linear"}}, "tune.schedule"),
+        ({"tune": {"scenario_clip": 1.5}}, "tune.scenario_clip = 1.5"),
+        ({"tune": {"patience": -1}}, "tune.patience"),
     ]
     for table, message in cases:
         with pytest.raises(ConfigError, match=message):

@@ -1,12 +1,20 @@
 """Tuned gains kept inside their SPEC §4 ranges by a smooth reparametrisation.
 
-Each tuned gain g ∈ (lo, hi) is written g = lo + (hi − lo) σ(z) with σ the logistic function
-and z ∈ ℝ unconstrained: the optimiser (optax or CMA-ES) moves z, every z gives a valid
-gain, and dg/dz = (hi − lo) σ(z)(1 − σ(z)) > 0 is smooth. Gains not tuned keep their base
-values. If F_a is tuned, F_r is kept at min(F_r, F_a) so the hysteresis stays well-formed.
+Each tuned gain g ∈ [lo, hi] is written g = lo + (hi − lo) u(z), u(z) = (1 + sin z) / 2, with
+z ∈ ℝ unconstrained: the optimiser (optax or CMA-ES) moves z, every z gives a valid gain, and
+dg/dz = (hi − lo) cos(z) / 2 is smooth. Unlike the logistic u = σ(z), the bounds are reached
+at finite z (±π/2) and are stationary points there, so a gain whose optimum sits on its bound
+gets there in a few steps. On ``configs/tune.toml`` the optimum found has M and F_n at their
+lower bounds and ξ_max near its upper one; with σ(z), Adam (which moves z by about its
+learning rate per step) took 48 steps of 0.15 to bring M from 6.7 to 0.38 kg on the 16,384
+per step GPU run, a move that is 1.0 in z here (u from 0.33 to 0.009) against 4.0 there.
+u folds back inside the range past ±π/2, so the tuner keeps Adam's z within
+[from_unit(0), from_unit(1)] (BOUND_MARGIN inside the bounds, where cos z ≠ 0 and a gain
+can leave its bound again). Gains not tuned keep their base values. If F_a is tuned, F_r is
+kept at min(F_r, F_a) so the hysteresis stays well-formed.
 
 One coupling on top of SPEC §4's ranges: the force limit stays :data:`FORCE_MARGIN` above
-the activation force, F_n ∈ (max(10, F_a + 5 N), 65). Below F_a the law would switch itself
+the activation force, F_n ∈ [max(10, F_a + 5 N), 65]. Below F_a the law would switch itself
 off at the force it regulates to and chatter at its activation threshold (an unconstrained
 run on ``configs/tune.toml`` went to F_n = 13 N < F_a = 15 N); the paper's F_n = 45 N sits
 well above F_a = 15 N.
@@ -24,7 +32,7 @@ DEFAULT_TUNED = ("virtual_mass", "normal_damping", "force_limit", "max_contact_s
 #: Optionally tuned as well: λ_t, F_a.
 OPTIONAL_TUNED = ("tangential_damping", "activation_force")
 TUNABLE = DEFAULT_TUNED + OPTIONAL_TUNED
-#: A gain at a range bound starts this fraction of the range inside it (σ(z) ≠ 0, 1).
+#: A gain at a range bound starts this fraction of the range inside it (u ≠ 0, 1: cos z ≠ 0).
 BOUND_MARGIN = 1e-3
 #: F_n is kept at least this far above F_a [N].
 FORCE_MARGIN = 5.0
@@ -60,15 +68,25 @@ def to_unconstrained(gains: SlidingDSGains, names) -> np.ndarray:
     z = []
     for n, v in zip(names, value):
         lo, hi = (float(b) for b in bounds(n, fa))
-        u = np.clip((v - lo) / (hi - lo), BOUND_MARGIN, 1.0 - BOUND_MARGIN)
-        z.append(np.log(u) - np.log1p(-u))
+        z.append(from_unit((v - lo) / (hi - lo)))
     return np.array(z)
+
+
+def from_unit(u) -> np.ndarray:
+    """z with u(z) = u, for u in [0, 1] (clipped BOUND_MARGIN inside): z = arcsin(2u − 1)."""
+    u = np.clip(np.asarray(u, float), BOUND_MARGIN, 1.0 - BOUND_MARGIN)
+    return np.arcsin(2.0 * u - 1.0)
+
+
+def unit(z):
+    """u(z) = (1 + sin z) / 2 ∈ [0, 1] (traceable)."""
+    return 0.5 * (1.0 + jnp.sin(jnp.asarray(z)))
 
 
 def from_unconstrained(z, base: SlidingDSGains, names) -> SlidingDSGains:
     """Gains with ``names`` set from z (traceable; z: (len(names),))."""
     names = tuple(names)
-    u = 1.0 / (1.0 + jnp.exp(-jnp.asarray(z)))
+    u = unit(z)
     values = {}
     if "activation_force" in names:  # first: F_n's bound depends on it
         lo, hi = bounds("activation_force")

@@ -8,22 +8,22 @@ surrogates of :mod:`jaxslide.metrics` stand in for them):
 =========================  ===============================================  ======  =======
 term                       per scenario                                     weight  at M0
 =========================  ===============================================  ======  =======
-``time_above_limit``       soft time above the ISO/TS 15066 quasi-static    2.0     0.137
+``time_above_limit``       soft time above the ISO/TS 15066 quasi-static    2.0     0.136
                            limit (130 N), Σ over pedestrians [s] / 1 s
-``impulse_above_limit``    impulse above the quasi-static + above the       1.0     2.97
+``impulse_above_limit``    impulse above the quasi-static + above the       1.0     2.94
                            transient limit (260 N) [N·s] / 10 N·s
 ``peak_force``             peak bumper force / 260 N (the transient limit)  0.5     1.55
-``force_tracking``         √(force error² + force std²) / 20 N over the     0.5     3.91
-                           sliding phase: the RMS of f - F_n in band units
-``transient_time``         soft time in contact outside F_n ± 20 N / 1 s    0.5     3.73
+``force_tracking``         RMS of f - F_n over the (soft) sliding phase     0.5     0.834
+                           (``soft_force_rms``) / 20 N, in band units
+``transient_time``         soft time in contact outside F_n ± 20 N / 1 s    0.5     3.76
 ``progress``               1 - progress / start distance to the attractor   5.0     0.140
-``frozen_time``            soft time slower than 0.05 m/s before arrival    0.5     1.19
+``frozen_time``            soft time slower than 0.05 m/s before arrival    0.5     1.16
                            [s] / 1 s
-``secondary_collisions``   (hull impulse + bystander impulse) / 10 N·s      1.0     1.24
+``secondary_collisions``   (hull impulse + bystander impulse) / 10 N·s      1.0     1.27
 =========================  ===============================================  ======  =======
 
 "at M0": the term's mean at the paper's gains on the held-out set of ``configs/tune.toml``
-(512 scenarios, 10 s, exact mode). The weights bring every weighted term to 0.3–3 there, with
+(2,048 scenarios, 10 s, exact mode). The weights bring every weighted term to 0.3–3 there, with
 the safety terms (time and impulse above the ISO limits) and the collisions with others
 largest; progress is weighted up so that a controller that freezes cannot look safe. Over
 the batch the costs are combined by their ``mean`` or, with ``risk = "cvar"``, by the
@@ -90,8 +90,8 @@ def objective_terms(metrics: Metrics, start_distance) -> dict[str, jnp.ndarray]:
         "impulse_above_limit": (metrics.impulse_above_quasi_static
                                 + metrics.impulse_above_transient) / IMPULSE_SCALE,
         "peak_force": metrics.peak_force / ISO_LOWER_LEG_TRANSIENT_LIMIT,
-        "force_tracking": jnp.sqrt(metrics.force_error ** 2 + metrics.std_force ** 2
-                                   + TRACKING_EPS ** 2) / TRACKING_BAND,
+        "force_tracking": jnp.sqrt(metrics.soft_force_rms ** 2 + TRACKING_EPS ** 2)
+                          / TRACKING_BAND,
         "transient_time": metrics.soft_out_of_band_time / TIME_SCALE,
         "progress": 1.0 - metrics.progress / start_distance,
         "frozen_time": metrics.soft_frozen_time / TIME_SCALE,

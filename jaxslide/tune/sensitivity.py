@@ -133,7 +133,9 @@ METRIC_UNITS = {"peak_force": "N", "onset_time": "s", "transient_time": "s", "me
                 "time_above_transient": "s", "impulse_above_transient": "N·s",
                 "progress": "m", "time_to_goal": "s", "lateral_deviation": "m",
                 "frozen_time": "s", "secondary_collisions": "-", "hull_contact_time": "s",
-                "peak_hull_force": "N"}
+                "peak_hull_force": "N", "soft_time_above_quasi_static": "s",
+                "soft_out_of_band_time": "s", "soft_frozen_time": "s", "hull_impulse": "N·s",
+                "bystander_impulse": "N·s", "soft_sliding_time": "s", "soft_force_rms": "N"}
 
 
 class Sensitivity(NamedTuple):

@@ -10,14 +10,24 @@ distribution; ``count`` scenarios per step), ``[simulation]``, ``[controller]`` 
     [objective.weights] # ObjectiveWeights (jaxslide/tune/objective.py)
 
 Gradient method (``adam``): each step draws a fresh minibatch of scenarios from the seeded
-generator (seed derived from (tune.seed, step)), takes ``value_and_grad`` of the objective
-through the whole closed loop in the controller's ``smooth`` mode, with each control period
-rematerialised (``jax.checkpoint``: memory ∝ horizon × carry, bounded for 10 s horizons),
-clips the gradient's global norm and applies Adam to the unconstrained gains
-(:mod:`jaxslide.tune.gains`). ``cmaes``: the same objective on the same minibatches and
-bounds, one generation (``population`` candidates) per step, with the ``cma`` package.
+generator (seed derived from (tune.seed, step)) and differentiates the objective through the
+whole closed loop in the controller's ``smooth`` mode. By default (``scenario_clip`` < 1)
+each scenario's gradient comes from forward mode (one tangent per tuned gain: memory does not
+grow with the horizon) and is clipped to a quantile of the batch's gradient norms before
+averaging (:func:`clipped_gradient`: why); with ``scenario_clip = 1`` the plain gradient comes
+from ``value_and_grad`` with each control period rematerialised (``jax.checkpoint``: memory ∝
+horizon × carry, bounded for 10 s horizons). The global norm is clipped and Adam (constant or
+cosine-decayed step) moves the unconstrained gains (:mod:`jaxslide.tune.gains`). ``cmaes``:
+the same objective on the same minibatches and bounds, one generation (``population``
+candidates) per step, with the ``cma`` package. With ``screen`` > 0 either method starts
+from the best of a quasi-random screen of the gain ranges (:func:`screen_start`: the
+objective has more than one basin).
 Every ``eval_every`` steps the current gains are scored on a held-out scenario set drawn
-from its own seed, in ``eval_mode`` (``exact``: the switches the robot runs).
+from its own seed, in ``eval_mode`` (``exact``: the switches the robot runs); with
+``patience`` > 0 the run stops early once that score has stalled (:func:`stalled`). The
+tuned gains are those of the best held-out evaluation (the start included), as early
+stopping restores its best point; their held-out score is thus a slightly optimistic
+estimate (``benchmarks/bench_tune.py`` scores them on an independent set as well).
 
 DIR receives: ``gains.json`` (the tuned gains by SPEC §4 name), ``report.json`` (before/after
 metrics on the held-out set, overall, per speed and per pedestrian type, and the objective's
@@ -53,6 +63,9 @@ from jaxslide.validate import (ConfigError, check_choice, check_number, check_nu
                                check_unknown)
 
 METHODS = ("adam", "cmaes")
+SCHEDULES = ("constant", "cosine")
+#: The cosine schedule ends at this fraction of the learning rate.
+COSINE_FLOOR = 0.1
 EVAL_MODES = ("exact", "smooth")
 SETTING_RANGES = {
     "steps": (1, 100_000, True),
@@ -64,6 +77,10 @@ SETTING_RANGES = {
     "seed": (0, 2**31 - 1, True),
     "population": (2, 1024, True),
     "sigma": (1e-3, 10.0, False),
+    "scenario_clip": (0.01, 1.0, False),
+    "screen": (0, 4096, True),
+    "patience": (0, 100_000, True),
+    "tolerance": (0.0, 1.0, False),
 }
 REPORT_METRICS = ("peak_force", "mean_force", "std_force", "transient_time",
                   "time_above_quasi_static", "impulse_above_quasi_static", "progress",
@@ -76,16 +93,26 @@ class TuneSettings:
 
     method: ``adam`` (gradients) or ``cmaes``;  gains: the SPEC §4 names tuned
     steps: optimiser steps (CMA-ES: generations);  learning_rate: Adam's, on z
+    schedule: ``constant`` or ``cosine`` (to COSINE_FLOOR × learning_rate at ``steps``)
     gradient_clip: global-norm clip;  eval_count: held-out scenarios
     eval_every, checkpoint_every: in steps;  eval_mode: controller mode of the evaluation
     seed: of the minibatch stream, the held-out set and CMA-ES
     population: CMA-ES candidates per generation;  sigma: CMA-ES initial step size on z
+    scenario_clip: each scenario's gradient is clipped to this quantile of the batch's
+        per-scenario gradient norms before averaging (1: the plain gradient of the objective;
+        see :func:`clipped_gradient`)
+    screen: before optimising, score this many quasi-random gain sets (scrambled Sobol over
+        the tuned gains' ranges) and the starting gains on one minibatch, and start from the
+        best (0: start from the config's gains); for either method (see :func:`screen_start`)
+    patience, tolerance: stop once the best held-out objective has not improved by more than
+        ``tolerance`` (relative) over ``patience`` evaluations in a row (0: run all steps)
     """
 
     method: str = "adam"
     gains: tuple[str, ...] = gain_map.DEFAULT_TUNED
     steps: int = 40
     learning_rate: float = 0.15
+    schedule: str = "constant"
     gradient_clip: float = 1.0
     eval_count: int = 256
     eval_every: int = 5
@@ -94,6 +121,10 @@ class TuneSettings:
     seed: int = 0
     population: int = 8
     sigma: float = 0.5
+    scenario_clip: float = 0.9
+    screen: int = 0
+    patience: int = 0
+    tolerance: float = 1e-3
 
 
 @dataclasses.dataclass(frozen=True)
@@ -119,6 +150,8 @@ def tune_config_from_dict(table: dict[str, Any]) -> TuneConfig:
     for name, value in tune_table.items():
         if name == "method":
             kwargs[name] = check_choice("tune", name, value, METHODS)
+        elif name == "schedule":
+            kwargs[name] = check_choice("tune", name, value, SCHEDULES)
         elif name == "eval_mode":
             kwargs[name] = check_choice("tune", name, value, EVAL_MODES)
         elif name == "gains":
@@ -188,6 +221,47 @@ def make_objective(config: TuneConfig, params: SimParams, sim: SimConfig):
     return f
 
 
+def clipped_gradient(config: TuneConfig, params: SimParams, sim: SimConfig):
+    """g(z, scenarios) -> (objective, gradient): the objective's gradient with each
+    scenario's share clipped, jittable.
+
+    Through 10 s of contact the per-scenario gradients are heavy-tailed: at the paper's gains
+    (``configs/tune.toml``, 1,024 scenarios) their norms have a median of 0.29, a 99th
+    percentile of 16 and a maximum of 2,100, and the few largest (chaotic contact sequences,
+    whose gradient describes the objective only over a tiny neighbourhood) set the sign of the
+    batch mean: on the held-out set its sign was wrong in every gain against the central
+    secant of the exact objective over ±0.2 in z. Clipped at the batch's 90th percentile, the
+    mean of four 256-scenario batches pointed within 12–38° of that secant (cosine 0.79–0.98;
+    the plain mean: −0.56–0.94).
+
+    So: the per-scenario Jacobian J (N, G) of the costs in forward mode (one tangent per tuned
+    gain), the scenario weights w = ∂ aggregate / ∂ costs (1/N for the mean; CVaR: the worst
+    scenarios), contributions c_i = N w_i J_i, each clipped to norm ≤ the ``scenario_clip``
+    quantile of the non-zero ‖c_i‖, and their mean.
+    """
+    names = config.settings.gains
+    lookahead = params.planner.lookahead
+    quantile = config.settings.scenario_clip
+
+    def costs(z, scenarios):
+        m = simulate(_with_gains(params, z, names), scenarios, sim).metrics
+        return scenario_costs(config.objective, m, start_distance(scenarios, lookahead))
+
+    def g(z, scenarios):
+        basis = jnp.eye(z.shape[0], dtype=z.dtype)
+        c, jac = jax.vmap(lambda v: jax.jvp(lambda z: costs(z, scenarios), (z,), (v,)),
+                          out_axes=(None, 1))(basis)
+        value, weights = jax.value_and_grad(lambda c: aggregate(config.objective, c))(c)
+        share = c.shape[0] * weights[:, None] * jac
+        norm = jnp.linalg.norm(share, axis=1)
+        active = weights > 0
+        limit = jnp.nanquantile(jnp.where(active, norm, jnp.nan), quantile)
+        scale = jnp.where(norm > limit, limit / jnp.maximum(norm, 1e-30), 1.0)
+        return value, jnp.mean(share * scale[:, None], axis=0)
+
+    return g
+
+
 def training_sim(config: TuneConfig) -> SimConfig:
     return dataclasses.replace(config.run.sim, remat=True, record=False)
 
@@ -202,6 +276,33 @@ def minibatch(config: TuneConfig, step: int):
     # Sharding: the batch split over the devices (a no-op on one device; jaxslide/sharding.py).
     return shard_scenarios(generate_scenarios(dataclasses.replace(config.run.scenarios,
                                                                   seed=seed % 2**31)))
+
+
+def screening_batch(config: TuneConfig):
+    """The scenarios of the screening (its own seed stream, like the held-out set)."""
+    seed = int(np.random.SeedSequence([config.settings.seed, 2**31 - 3]).generate_state(1)[0])
+    return shard_scenarios(generate_scenarios(dataclasses.replace(config.run.scenarios,
+                                                                  seed=seed % 2**31)))
+
+
+def screen_start(config: TuneConfig, z0, population_value):
+    """(z, candidates, values): the best of the starting point z0 and ``screen`` scrambled
+    Sobol points u ∈ (0, 1)^G of the tuned gains' ranges (z from :func:`gains.from_unit`),
+    scored by the training objective on :func:`screening_batch`. The objective of these gains
+    is not unimodal (on ``configs/tune.toml`` it has a basin at F_n near its upper bound,
+    next to the paper's gains, and a lower one at F_n = F_a + 5 N with a light, fast law),
+    and a local method stays in the basin it starts in; the screen picks the basin, the
+    optimiser refines it.
+    """
+    from scipy.stats import qmc
+
+    s = config.settings
+    sobol = qmc.Sobol(d=len(s.gains), scramble=True, seed=s.seed)
+    u = sobol.random_base2(int(np.ceil(np.log2(s.screen))))[:s.screen]  # a prefix of 2^m
+    candidates = np.concatenate([np.asarray(z0)[None], gain_map.from_unit(u)])
+    candidates = jnp.asarray(candidates, z0.dtype)
+    values = np.asarray(population_value(candidates, screening_batch(config)))
+    return candidates[int(np.argmin(values))], candidates, values
 
 
 def held_out(config: TuneConfig):
@@ -296,22 +397,33 @@ def tune(config: TuneConfig, out, resume: bool = False, progress: bool = True,
     evaluate = jax.jit(make_objective(config, _eval_params(config), eval_sim(config)))
     objective = make_objective(config, _train_params(config), training_sim(config))
     per_step = config.run.scenarios.count * (s.population if s.method == "cmaes" else 1)
+    population_value = jax.jit(jax.vmap(lambda z, sc: objective(z, sc)[0], (0, None)))
+    checkpoint = out / "checkpoint.npz"
+    z_config, screened = z0, None
+    if s.screen and not (resume and checkpoint.is_file()):
+        z0, candidates, values = screen_start(config, z0, population_value)
+        screened = {"rollouts": len(values) * config.run.scenarios.count,
+                    "start_value": float(values[0]), "best_value": float(values.min()),
+                    "gains": gain_map.gains_dict(gain_map.from_unconstrained(z0, base, names))}
 
     if s.method == "adam":
         optimizer = optax.chain(optax.clip_by_global_norm(s.gradient_clip),
-                                optax.adam(s.learning_rate))
-        value_and_grad = jax.jit(jax.value_and_grad(lambda z, sc: objective(z, sc)[0]))
+                                optax.adam(learning_rate_schedule(s)))
+        if s.scenario_clip < 1.0:  # forward mode: no residuals, so no remat needed
+            value_and_grad = jax.jit(clipped_gradient(config, _train_params(config),
+                                                      eval_sim(config)))
+        else:
+            value_and_grad = jax.jit(jax.value_and_grad(lambda z, sc: objective(z, sc)[0]))
         state = (z0, optimizer.init(z0))
+        z_lo, z_hi = (float(gain_map.from_unit(u)) for u in (0.0, 1.0))
     else:
         import cma
         es = cma.CMAEvolutionStrategy(np.asarray(z0, float), s.sigma,
                                       {"popsize": s.population, "seed": s.seed + 1,
                                        "verbose": -9})
-        population_value = jax.jit(jax.vmap(lambda z, sc: objective(z, sc)[0], (0, None)))
         state = (z0, jnp.zeros(()))  # the mean and a placeholder; es pickled in meta
     curves: list[dict] = []
     first = 0
-    checkpoint = out / "checkpoint.npz"
     if resume and checkpoint.is_file():
         state, meta = load_checkpoint(checkpoint, state)
         curves, first = meta["curves"], meta["step"] + 1
@@ -319,17 +431,29 @@ def tune(config: TuneConfig, out, resume: bool = False, progress: bool = True,
             import pickle
             es = pickle.loads(bytes.fromhex(meta["cmaes"]))
 
-    z_before = z0
+    z_before = z_config
     before = evaluate_gains(config, z_before, eval_scenarios, evaluate)
     if not curves:
         curves.append({"step": 0, "rollouts": 0, "train_objective": None,
                        "held_out_objective": before["objective"],
                        "gains": gain_map.gains_dict(
-                           gain_map.from_unconstrained(z0, base, names)), "seconds": 0.0})
+                           gain_map.from_unconstrained(z_config, base, names)), "seconds": 0.0,
+                       "z": np.asarray(z_config).tolist()})
+        if screened:  # the screened start: step 0 again, after the screening's rollouts
+            curves.append({"step": 0, "rollouts": screened["rollouts"],
+                           "train_objective": screened["best_value"], "screened": True,
+                           "held_out_objective": evaluate_gains(config, z0, eval_scenarios,
+                                                                evaluate)["objective"],
+                           "gains": screened["gains"], "seconds": 0.0,
+                           "z": np.asarray(z0).tolist()})
+    spent = curves[-1]["rollouts"] - curves[-1]["step"] * per_step  # the screening's
     bar = tqdm(total=s.steps, initial=first, disable=not progress, unit="step", desc=s.method,
                dynamic_ncols=True)
     start = time.perf_counter() - (curves[-1]["seconds"] if curves else 0.0)
+    converged = stalled(curves, s)
     for step in range(first, s.steps):
+        if converged:
+            break
         scenarios = minibatch(config, step)
         if s.method == "adam":
             z, opt_state = state
@@ -337,7 +461,8 @@ def tune(config: TuneConfig, out, resume: bool = False, progress: bool = True,
             if not bool(jnp.all(jnp.isfinite(grad))):
                 raise FloatingPointError(f"step {step}: non-finite gradient {np.asarray(grad)}")
             updates, opt_state = optimizer.update(grad, opt_state, z)
-            z = optax.apply_updates(z, updates)
+            # Past ±π/2, u(z) folds back inside the range: keep momentum from carrying z there.
+            z = jnp.clip(optax.apply_updates(z, updates), z_lo, z_hi)
             state = (z, opt_state)
         else:
             candidates = np.asarray(es.ask())
@@ -347,15 +472,17 @@ def tune(config: TuneConfig, out, resume: bool = False, progress: bool = True,
             state = (jnp.asarray(es.mean, z0.dtype), state[1])
         bar.update(1)
         bar.set_postfix(objective=f"{float(value):.4f}")
-        record = {"step": step + 1, "rollouts": (step + 1) * per_step,
+        record = {"step": step + 1, "rollouts": spent + (step + 1) * per_step,
                   "train_objective": float(value), "held_out_objective": None,
                   "gains": gain_map.gains_dict(gain_map.from_unconstrained(state[0], base, names)),
                   "seconds": time.perf_counter() - start}
         if (step + 1) % s.eval_every == 0 or step + 1 == s.steps:
             record["held_out_objective"] = evaluate_gains(config, state[0], eval_scenarios,
                                                           evaluate)["objective"]
+            record["z"] = np.asarray(state[0]).tolist()
         curves.append(record)
-        if (step + 1) % s.checkpoint_every == 0 or step + 1 == s.steps:
+        converged = stalled(curves, s)
+        if (step + 1) % s.checkpoint_every == 0 or step + 1 == s.steps or converged:
             meta = {"step": step, "curves": curves}
             if s.method == "cmaes":
                 import pickle
@@ -363,12 +490,25 @@ def tune(config: TuneConfig, out, resume: bool = False, progress: bool = True,
             save_checkpoint(checkpoint, state, meta)
     bar.close()
 
-    z_after = state[0]
+    # The tuned gains: the best held-out evaluation of the run (the start included), as
+    # early stopping restores its best point; the held-out score of the last iterate is
+    # reported beside it (final_held_out).
+    scored = [c for c in curves if c["held_out_objective"] is not None]
+    chosen = min(scored, key=lambda c: c["held_out_objective"])
+    z_after = jnp.asarray(chosen["z"], z0.dtype)
     after = evaluate_gains(config, z_after, eval_scenarios, evaluate)
     gains_before = gain_map.gains_dict(gain_map.from_unconstrained(z_before, base, names))
     gains_after = gain_map.gains_dict(gain_map.from_unconstrained(z_after, base, names))
-    report = {"method": s.method, "tuned": list(names), "steps": s.steps,
-              "scenarios_per_step": config.run.scenarios.count, "rollouts": s.steps * per_step,
+    steps = curves[-1]["step"]
+    if converged:
+        log(f"converged after {steps} steps: the best held-out objective improved by less "
+            f"than {s.tolerance:g} over the last {s.patience} evaluations")
+    report = {"method": s.method, "tuned": list(names), "steps": steps,
+              "converged": converged, "scenario_clip": s.scenario_clip,
+              "selected_step": chosen["step"], "selected_rollouts": chosen["rollouts"],
+              "final_held_out": scored[-1]["held_out_objective"],
+              "scenarios_per_step": config.run.scenarios.count,
+              "rollouts": curves[-1]["rollouts"], "screen": s.screen,
               "held_out_scenarios": s.eval_count, "eval_mode": s.eval_mode,
               "gains_before": gains_before, "gains_after": gains_after,
               "before": before, "after": after,
@@ -378,7 +518,27 @@ def tune(config: TuneConfig, out, resume: bool = False, progress: bool = True,
     (out / "curves.json").write_text(json.dumps(curves, indent=1) + "\n")
     plot_curves(curves, names, out / "curves.png")
     log(format_report(before, after, gains_before, gains_after, names))
+    log(f"tuned gains: the best held-out evaluation, step {chosen['step']} of {steps} "
+        f"({chosen['rollouts']} rollouts); the last iterate scored "
+        f"{scored[-1]['held_out_objective']:.4f}")
     return report
+
+
+def learning_rate_schedule(settings: TuneSettings):
+    if settings.schedule == "cosine":
+        return optax.cosine_decay_schedule(settings.learning_rate, settings.steps,
+                                           alpha=COSINE_FLOOR)
+    return settings.learning_rate
+
+
+def stalled(curves: list[dict], settings: TuneSettings) -> bool:
+    """Whether the best held-out objective of ``curves`` has improved by no more than
+    ``tolerance`` (relative) over the last ``patience`` evaluations (never, if patience = 0)."""
+    held = [c["held_out_objective"] for c in curves if c["held_out_objective"] is not None]
+    if settings.patience == 0 or len(held) <= settings.patience:
+        return False
+    before = min(held[:-settings.patience])
+    return min(held[-settings.patience:]) > before - settings.tolerance * abs(before)
 
 
 def plot_curves(curves: list[dict], names, path: Path) -> Path:
