@@ -58,19 +58,14 @@ def _run(config, method, steps, seed, eval_every, population, out):
 def test_objective(config, gains: dict, count: int, seed: int) -> float:
     """Objective (eval mode) of ``gains`` on an independent scenario set: ``count`` scenarios
     from a seed stream that neither the minibatches nor the held-out set use."""
-    import numpy as np
-
-    from jaxslide.model.scenarios import generate_scenarios
     from jaxslide.tune import gains as gain_map
-    from jaxslide.tune.tuner import evaluate_gains
+    from jaxslide.tune.tuner import TEST_STREAM, evaluate_gains, scenario_stream
 
     names = config.settings.gains
     base = config.run.params.controller.sliding.replace(**{n: gains[n] for n in names})
     z = gain_map.to_unconstrained(base, names)
-    seed = int(np.random.SeedSequence([seed, 2**31 - 2]).generate_state(1)[0]) % 2**31
-    scenarios = generate_scenarios(dataclasses.replace(config.run.scenarios, seed=seed,
-                                                       count=count))
-    return evaluate_gains(config, z, scenarios)["objective"]
+    config = dataclasses.replace(config, settings=dataclasses.replace(config.settings, seed=seed))
+    return evaluate_gains(config, z, scenario_stream(config, TEST_STREAM, count))["objective"]
 
 
 def main(argv=None):

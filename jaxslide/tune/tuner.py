@@ -239,13 +239,11 @@ def clipped_gradient(config: TuneConfig, params: SimParams, sim: SimConfig):
     scenarios), contributions c_i = N w_i J_i, each clipped to norm ≤ the ``scenario_clip``
     quantile of the non-zero ‖c_i‖, and their mean.
     """
-    names = config.settings.gains
-    lookahead = params.planner.lookahead
+    objective = make_objective(config, params, sim)
     quantile = config.settings.scenario_clip
 
     def costs(z, scenarios):
-        m = simulate(_with_gains(params, z, names), scenarios, sim).metrics
-        return scenario_costs(config.objective, m, start_distance(scenarios, lookahead))
+        return objective(z, scenarios)[1][0]
 
     def g(z, scenarios):
         basis = jnp.eye(z.shape[0], dtype=z.dtype)
@@ -270,19 +268,27 @@ def eval_sim(config: TuneConfig) -> SimConfig:
     return dataclasses.replace(config.run.sim, remat=False, record=False)
 
 
+#: Scenario streams beside the minibatches (keys 0, 1, ...: the optimiser steps).
+HELD_OUT_STREAM, TEST_STREAM, SCREEN_STREAM = 2**31 - 1, 2**31 - 2, 2**31 - 3
+
+
+def scenario_stream(config: TuneConfig, key: int, count: int | None = None):
+    """The config's scenario distribution drawn from seed (tune.seed, key): ``count``
+    scenarios (default: the per-step count), split over the devices (a no-op on one device;
+    :mod:`jaxslide.sharding`)."""
+    seed = int(np.random.SeedSequence([config.settings.seed, key]).generate_state(1)[0])
+    return shard_scenarios(generate_scenarios(dataclasses.replace(
+        config.run.scenarios, seed=seed % 2**31, count=count or config.run.scenarios.count)))
+
+
 def minibatch(config: TuneConfig, step: int):
     """The scenarios of optimiser step ``step``: a fresh draw, seeded by (seed, step)."""
-    seed = int(np.random.SeedSequence([config.settings.seed, step]).generate_state(1)[0])
-    # Sharding: the batch split over the devices (a no-op on one device; jaxslide/sharding.py).
-    return shard_scenarios(generate_scenarios(dataclasses.replace(config.run.scenarios,
-                                                                  seed=seed % 2**31)))
+    return scenario_stream(config, step)
 
 
 def screening_batch(config: TuneConfig):
     """The scenarios of the screening (its own seed stream, like the held-out set)."""
-    seed = int(np.random.SeedSequence([config.settings.seed, 2**31 - 3]).generate_state(1)[0])
-    return shard_scenarios(generate_scenarios(dataclasses.replace(config.run.scenarios,
-                                                                  seed=seed % 2**31)))
+    return scenario_stream(config, SCREEN_STREAM)
 
 
 def screen_start(config: TuneConfig, z0, population_value):
@@ -307,10 +313,7 @@ def screen_start(config: TuneConfig, z0, population_value):
 
 def held_out(config: TuneConfig):
     """The held-out evaluation set: its own seed stream, never used for a training step."""
-    seed = int(np.random.SeedSequence([config.settings.seed, 2**31 - 1]).generate_state(1)[0])
-    # Sharding: the batch split over the devices (a no-op on one device; jaxslide/sharding.py).
-    return shard_scenarios(generate_scenarios(dataclasses.replace(
-        config.run.scenarios, seed=seed % 2**31, count=config.settings.eval_count)))
+    return scenario_stream(config, HELD_OUT_STREAM, config.settings.eval_count)
 
 
 # ---------------------------------------------------------------------------------------
