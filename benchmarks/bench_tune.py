@@ -41,17 +41,17 @@ def _run(config, method, steps, seed, eval_every, population, out):
                   log=lambda *_: None)
     seconds = time.perf_counter() - t0
     curves = json.loads((Path(out) / "curves.json").read_text())
-    best, running, best_gains = [], float("inf"), None
+    best, running = [], float("inf")
     for c in curves:
         if c["held_out_objective"] is None:
             continue
-        if c["held_out_objective"] < running:
-            running, best_gains = c["held_out_objective"], c["gains"]
+        running = min(running, c["held_out_objective"])
         best.append({"rollouts": c["rollouts"], "held_out": c["held_out_objective"],
                      "best_held_out": running})
+    # The tuner's gains are its best held-out evaluation: best_gains scores final_best.
     return {"method": method, "steps": report["steps"], "rollouts": report["rollouts"],
             "seconds": seconds, "curve": best, "final_best": running,
-            "final_held_out": best[-1]["held_out"], "best_gains": best_gains,
+            "final_held_out": report["final_held_out"], "best_gains": report["gains_after"],
             "gains_after": report["gains_after"]}
 
 
