@@ -10,6 +10,14 @@ Reported per seed: each method's curve and best held-out objective; the rollouts
 needed to reach CMA-ES's final best (``adam_rollouts_to_cmaes_best``) and the ratio
 ``cmaes_rollouts / adam_rollouts_to_cmaes_best`` (the issue's target: at least 5).
 
+The best of several held-out evaluations is an optimistic score, and more so for the run
+that makes more of them near the optimum, where the exact objective is rough at the scale of
+the differences (0.1–0.5 %). So with ``--test-count`` both methods' selections are also scored
+on an independent test set: CMA-ES's final gains, and Adam's selection at every evaluation
+that changed it, each paired with CMA-ES's on the same scenarios (difference and standard
+error). ``test.adam_rollouts_to_cmaes``: the first point no worse than CMA-ES there;
+``..._within_resolution``: no worse by more than RESOLUTION standard errors.
+
     python benchmarks/bench_tune.py --json benchmarks/results/bench_tune_cpu.json
     python benchmarks/bench_tune.py --quick --json /tmp/t.json      # smoke run
 """
@@ -28,8 +36,13 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
+import numpy as np  # noqa: E402
 from bench_sim import device_info, versions  # noqa: E402
 from jaxslide.tune.tuner import load_tune_config, tune  # noqa: E402
+
+#: On the test set, Adam "reaches" CMA-ES within resolution when its mean cost exceeds
+#: CMA-ES's by at most this many paired standard errors.
+RESOLUTION = 2.0
 
 
 def _run(config, method, steps, seed, eval_every, population, out):
@@ -45,9 +58,10 @@ def _run(config, method, steps, seed, eval_every, population, out):
     for c in curves:
         if c["held_out_objective"] is None:
             continue
+        improved = c["held_out_objective"] < running
         running = min(running, c["held_out_objective"])
         best.append({"rollouts": c["rollouts"], "held_out": c["held_out_objective"],
-                     "best_held_out": running})
+                     "best_held_out": running, "improved": improved, "gains": c["gains"]})
     # The tuner's gains are its best held-out evaluation: best_gains scores final_best.
     return {"method": method, "steps": report["steps"], "rollouts": report["rollouts"],
             "seconds": seconds, "curve": best, "final_best": running,
@@ -55,17 +69,57 @@ def _run(config, method, steps, seed, eval_every, population, out):
             "gains_after": report["gains_after"]}
 
 
-def test_objective(config, gains: dict, count: int, seed: int) -> float:
-    """Objective (eval mode) of ``gains`` on an independent scenario set: ``count`` scenarios
-    from a seed stream that neither the minibatches nor the held-out set use."""
+def test_costs(config, gains: dict, count: int, seed: int, evaluate=None):
+    """Per-scenario costs (N,) of ``gains`` (eval mode) on an independent scenario set:
+    ``count`` scenarios from a seed stream that neither the minibatches nor the held-out
+    set use."""
+    import jax
+
     from jaxslide.tune import gains as gain_map
-    from jaxslide.tune.tuner import TEST_STREAM, evaluate_gains, scenario_stream
+    from jaxslide.tune.tuner import (TEST_STREAM, _eval_params, eval_sim, make_objective,
+                                     scenario_stream)
 
     names = config.settings.gains
     base = config.run.params.controller.sliding.replace(**{n: gains[n] for n in names})
-    z = gain_map.to_unconstrained(base, names)
+    z = jax.numpy.asarray(gain_map.to_unconstrained(base, names))
     config = dataclasses.replace(config, settings=dataclasses.replace(config.settings, seed=seed))
-    return evaluate_gains(config, z, scenario_stream(config, TEST_STREAM, count))["objective"]
+    evaluate = evaluate or jax.jit(make_objective(config, _eval_params(config), eval_sim(config)))
+    return np.asarray(evaluate(z, scenario_stream(config, TEST_STREAM, count))[1][0], float)
+
+
+def paired(costs, reference) -> dict:
+    """Mean objective of ``costs`` against ``reference`` on the same scenarios: the
+    difference and its standard error (paired, over scenarios)."""
+    d = np.asarray(costs) - np.asarray(reference)
+    return {"objective": float(np.mean(costs)), "difference": float(d.mean()),
+            "standard_error": float(d.std(ddof=1) / np.sqrt(len(d)))}
+
+
+def test_comparison(config, adam, cmaes, count: int, seed: int, evaluate) -> dict:
+    """The gains each method would return on an independent test set. Adam's: at every
+    evaluation that improved its best held-out score (the tuner's result, had the run
+    stopped there), each against CMA-ES's final gains on the same scenarios."""
+    start = config.run.params.controller.sliding
+    start = {n: float(getattr(start, n)) for n in config.settings.gains}
+    reference = test_costs(config, cmaes["best_gains"], count, seed, evaluate)
+    curve = []
+    for point in adam["curve"]:
+        if point["improved"]:
+            costs = test_costs(config, point["gains"], count, seed, evaluate)
+            curve.append({"rollouts": point["rollouts"], **paired(costs, reference)})
+    strict = next((c["rollouts"] for c in curve if c["difference"] <= 0 and c["rollouts"]),
+                  None)
+    resolved = next((c["rollouts"] for c in curve if c["rollouts"]
+                     and c["difference"] <= RESOLUTION * c["standard_error"]), None)
+    return {"scenarios": count,
+            "start": float(test_costs(config, start, count, seed, evaluate).mean()),
+            "adam": paired(test_costs(config, adam["best_gains"], count, seed, evaluate),
+                           reference)["objective"],
+            "cmaes": float(reference.mean()), "adam_curve": curve,
+            "adam_rollouts_to_cmaes": strict,
+            "adam_rollouts_to_cmaes_within_resolution": resolved,
+            "rollout_ratio": cmaes["rollouts"] / strict if strict else None,
+            "rollout_ratio_within_resolution": cmaes["rollouts"] / resolved if resolved else None}
 
 
 def main(argv=None):
@@ -99,6 +153,10 @@ def main(argv=None):
         settings = dataclasses.replace(settings, eval_count=args.eval_count)
     config = dataclasses.replace(config, run=run, settings=settings)
 
+    import jax
+
+    from jaxslide.tune.tuner import _eval_params, eval_sim, make_objective
+    evaluate = jax.jit(make_objective(config, _eval_params(config), eval_sim(config)))
     seeds = []
     for seed in args.seeds:
         with tempfile.TemporaryDirectory() as tmp:
@@ -112,21 +170,23 @@ def main(argv=None):
                "adam_rollouts_to_cmaes_best": reach,
                "rollout_ratio": (cmaes["rollouts"] / reach) if reach else None}
         if args.test_count:
-            start = config.run.params.controller.sliding
-            row["test"] = {"scenarios": args.test_count, **{
-                name: test_objective(config, gains, args.test_count, seed)
-                for name, gains in (("start", {n: float(getattr(start, n))
-                                               for n in config.settings.gains}),
-                                    ("adam", adam["best_gains"]),
-                                    ("cmaes", cmaes["best_gains"]))}}
-            print(f"seed {seed}: independent test set ({args.test_count}): " + ", ".join(
-                f"{k} {v:.4f}" for k, v in row["test"].items() if k != "scenarios"), flush=True)
+            row["test"] = test_comparison(config, adam, cmaes, args.test_count, seed, evaluate)
+            t = row["test"]
+            print(f"seed {seed}: independent test set ({args.test_count}): start "
+                  f"{t['start']:.4f}, adam {t['adam']:.4f}, cmaes {t['cmaes']:.4f}; adam's "
+                  f"selection reaches cmaes' after {t['adam_rollouts_to_cmaes']} rollouts, "
+                  f"within {RESOLUTION:g} SE after "
+                  f"{t['adam_rollouts_to_cmaes_within_resolution']}", flush=True)
         seeds.append(row)
+        write_report(args, config, seeds)  # after every seed: a cut-off run keeps its seeds
         ratio = "not reached" if reach is None else f"{row['rollout_ratio']:.1f}x"
         print(f"seed {seed}: adam best {adam['final_best']:.4f} ({adam['rollouts']} rollouts, "
               f"{adam['seconds']:.0f} s); cmaes best {cmaes['final_best']:.4f} "
               f"({cmaes['rollouts']} rollouts, {cmaes['seconds']:.0f} s); adam reaches cmaes' "
               f"best after {reach} rollouts: {ratio}", flush=True)
+
+
+def write_report(args, config, seeds):
     report = {
         "benchmark": "jaxslide.tune gradient vs CMA-ES",
         "device": device_info(), "versions": versions(),
@@ -146,14 +206,20 @@ def main(argv=None):
             "final_best": "best_held_out at the end of the run",
             "adam_rollouts_to_cmaes_best": "the first evaluation at which adam's best_held_out "
                                            "is at most cmaes' final_best",
-            "test": "objective of each method's best_held_out gains on an independent set"},
+            "test": "objective of each method's best_held_out gains on an independent set",
+            "test.adam_curve": "adam's selection (its best_held_out gains so far) at each "
+                               "evaluation that improved it, on the test set: objective, "
+                               "difference to cmaes' final gains and its paired standard error",
+            "test.adam_rollouts_to_cmaes": "the first such point whose difference is <= 0",
+            "test.adam_rollouts_to_cmaes_within_resolution":
+                f"the first such point whose difference is <= {RESOLUTION:g} standard errors"},
         "seeds": seeds,
     }
     if args.json:
         path = Path(args.json)
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps(report, indent=1) + "\n")
-        print(f"wrote {path}")
+        print(f"wrote {path}", flush=True)
 
 
 if __name__ == "__main__":

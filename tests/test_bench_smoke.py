@@ -75,7 +75,17 @@ def test_bench_tune_quick_writes_the_json(tmp_path):
     screened = (report["config"]["screen"] + 1) * 4  # both start from the same screen
     assert row["cmaes"]["rollouts"] == screened + 1 * 4 * 4
     assert row["adam"]["rollouts"] == screened + 2 * 4
-    assert all(np.isfinite(row["test"][k]) for k in ("start", "adam", "cmaes"))
+    test = row["test"]
+    assert all(np.isfinite(test[k]) for k in ("start", "adam", "cmaes"))
+    # Adam's selection on the test set, at each evaluation that changed it (the start first),
+    # paired with CMA-ES's final gains: difference = its objective - CMA-ES's.
+    improved = [p for p in row["adam"]["curve"] if p["improved"]]
+    assert [c["rollouts"] for c in test["adam_curve"]] == [p["rollouts"] for p in improved]
+    assert test["adam_curve"][0]["rollouts"] == 0
+    assert abs(test["adam_curve"][0]["objective"] - test["start"]) < 1e-5
+    for c in test["adam_curve"]:
+        assert abs(c["difference"] - (c["objective"] - test["cmaes"])) < 1e-5
+        assert np.isfinite(c["standard_error"]) and c["standard_error"] >= 0
 
 
 def test_bench_sim_splits_batches_over_two_cpu_devices(tmp_path):
@@ -94,3 +104,13 @@ def test_bench_sim_splits_batches_over_two_cpu_devices(tmp_path):
         [sys.executable, str(ROOT / "benchmarks" / "bench_sim.py"), "--quick", "--devices", "0"],
         cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
     assert bad.returncode != 0 and "--devices 0" in bad.stderr
+
+
+def test_bench_tune_paired_comparison_by_hand():
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    from bench_tune import paired
+
+    # d = (1, 0, 1, -1): mean 0.25, sample std sqrt(2.75 / 3), SE = std / 2.
+    result = paired([1.0, 2.0, 3.0, 4.0], [0.0, 2.0, 2.0, 5.0])
+    assert result["objective"] == 2.5 and result["difference"] == 0.25
+    assert abs(result["standard_error"] - np.sqrt(2.75 / 3) / 2) < 1e-12

@@ -33,9 +33,17 @@ def test_reparametrisation_stays_in_range_and_round_trips():
     back = gain_map.from_unconstrained(jnp.asarray(z), base, names)
     for n in names:
         lo, hi = (float(b) for b in gain_map.bounds(n, base.activation_force))
-        expected = np.clip(getattr(base, n), lo + gain_map.BOUND_MARGIN * (hi - lo),
-                           hi - gain_map.BOUND_MARGIN * (hi - lo))
+        v, margin = float(getattr(base, n)), gain_map.BOUND_MARGIN
+        if n in gain_map.LOG_SCALED:  # g = lo (hi / lo)^u
+            u = np.clip(np.log(v / lo) / np.log(hi / lo), margin, 1 - margin)
+            expected = lo * (hi / lo) ** u
+        else:
+            expected = np.clip(v, lo + margin * (hi - lo), hi - margin * (hi - lo))
         assert abs(float(getattr(back, n)) - expected) < 1e-4 * (hi - lo), n
+    # The virtual mass is log-scaled: the paper's M = 2 kg is the middle of [0.2, 20] kg.
+    assert abs(float(gain_map.unit(z[names.index("virtual_mass")])) - 0.5) < 1e-9
+    assert abs(float(gain_map.from_unconstrained(
+        jnp.zeros(1), base, ("virtual_mass",)).virtual_mass) - 2.0) < 1e-4
     for extreme in (-60.0, 60.0):
         for tuned in (names, gain_map.DEFAULT_TUNED):
             g = gain_map.from_unconstrained(jnp.full(len(tuned), extreme), base, tuned)

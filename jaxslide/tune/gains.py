@@ -7,11 +7,19 @@ at finite z (±π/2) and are stationary points there, so a gain whose optimum si
 gets there in a few steps. On ``configs/tune.toml`` the optimum found has M and F_n at their
 lower bounds and ξ_max near its upper one; with σ(z), Adam (which moves z by about its
 learning rate per step) took 48 steps of 0.15 to bring M from 6.7 to 0.38 kg on the 16,384
-per step GPU run, a move that is 1.0 in z here (u from 0.33 to 0.009) against 4.0 there.
-u folds back inside the range past ±π/2, so the tuner keeps Adam's z within
-[from_unit(0), from_unit(1)] (BOUND_MARGIN inside the bounds, where cos z ≠ 0 and a gain
-can leave its bound again). Gains not tuned keep their base values. If F_a is tuned, F_r is
-kept at min(F_r, F_a) so the hysteresis stays well-formed.
+per step GPU run. u folds back inside the range past ±π/2, so the tuner keeps Adam's z
+within [from_unit(0), from_unit(1)] (BOUND_MARGIN inside the bounds, where cos z ≠ 0 and a
+gain can leave its bound again). Gains not tuned keep their base values. If F_a is tuned,
+F_r is kept at min(F_r, F_a) so the hysteresis stays well-formed.
+
+The virtual mass (:data:`LOG_SCALED`) is scaled logarithmically instead, g = lo (hi / lo)^u(z):
+its range spans two decades, it acts through 1/M (the law's step is T_s / M times the force
+error), and the objective changes by as much between 0.2 and 0.3 kg as between 0.45 and
+1.2 kg (exact objective of ``configs/tune.toml`` on 1,024 scenarios with λ_n = 0.01 kg/s,
+F_n = 20 N and ξ_max = 1 m/s: 8.006, 8.119, 8.165, 8.300). On a linear scale that first
+step is 0.005 of the range, less than one Adam step in z near the bound, and in
+``make demo`` the iterate's M wandered between 0.22 and 0.88 kg with the minibatch noise.
+The paper's M = 2 kg sits at u = 1/2 of the log scale.
 
 One coupling on top of SPEC §4's ranges: the force limit stays :data:`FORCE_MARGIN` above
 the activation force, F_n ∈ [max(10, F_a + 5 N), 65]. Below F_a the law would switch itself
@@ -36,6 +44,8 @@ TUNABLE = DEFAULT_TUNED + OPTIONAL_TUNED
 BOUND_MARGIN = 1e-3
 #: F_n is kept at least this far above F_a [N].
 FORCE_MARGIN = 5.0
+#: Gains on a logarithmic scale between their bounds (both > 0).
+LOG_SCALED = ("virtual_mass",)
 
 
 def check_tuned(names) -> tuple[str, ...]:
@@ -68,8 +78,19 @@ def to_unconstrained(gains: SlidingDSGains, names) -> np.ndarray:
     z = []
     for n, v in zip(names, value):
         lo, hi = (float(b) for b in bounds(n, fa))
-        z.append(from_unit((v - lo) / (hi - lo)))
+        if n in LOG_SCALED:
+            u = np.log(max(v, lo) / lo) / np.log(hi / lo)
+        else:
+            u = (v - lo) / (hi - lo)
+        z.append(from_unit(u))
     return np.array(z)
+
+
+def _gain(name, u, lo, hi):
+    """The gain at u ∈ [0, 1] of its range (traceable)."""
+    if name in LOG_SCALED:
+        return lo * (hi / lo) ** u
+    return lo + (hi - lo) * u
 
 
 def from_unit(u) -> np.ndarray:
@@ -90,12 +111,13 @@ def from_unconstrained(z, base: SlidingDSGains, names) -> SlidingDSGains:
     values = {}
     if "activation_force" in names:  # first: F_n's bound depends on it
         lo, hi = bounds("activation_force")
-        values["activation_force"] = lo + (hi - lo) * u[names.index("activation_force")]
+        values["activation_force"] = _gain("activation_force",
+                                           u[names.index("activation_force")], lo, hi)
     fa = values.get("activation_force", base.activation_force)
     for i, n in enumerate(names):
         if n not in values:
             lo, hi = bounds(n, fa)
-            values[n] = lo + (hi - lo) * u[i]
+            values[n] = _gain(n, u[i], lo, hi)
     gains = base.replace(**values)
     if "activation_force" in names:
         gains = gains.replace(release_force=jnp.minimum(gains.release_force,

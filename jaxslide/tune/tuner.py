@@ -121,7 +121,7 @@ class TuneSettings:
     seed: int = 0
     population: int = 8
     sigma: float = 0.5
-    scenario_clip: float = 0.9
+    scenario_clip: float = 0.5
     screen: int = 0
     patience: int = 0
     tolerance: float = 1e-3
@@ -225,14 +225,23 @@ def clipped_gradient(config: TuneConfig, params: SimParams, sim: SimConfig):
     """g(z, scenarios) -> (objective, gradient): the objective's gradient with each
     scenario's share clipped, jittable.
 
-    Through 10 s of contact the per-scenario gradients are heavy-tailed: at the paper's gains
-    (``configs/tune.toml``, 1,024 scenarios) their norms have a median of 0.29, a 99th
-    percentile of 16 and a maximum of 2,100, and the few largest (chaotic contact sequences,
-    whose gradient describes the objective only over a tiny neighbourhood) set the sign of the
-    batch mean: on the held-out set its sign was wrong in every gain against the central
-    secant of the exact objective over ±0.2 in z. Clipped at the batch's 90th percentile, the
-    mean of four 256-scenario batches pointed within 12–38° of that secant (cosine 0.79–0.98;
-    the plain mean: −0.56–0.94).
+    Through 10 s of contact the per-scenario gradients are heavy-tailed, and the few largest
+    (chaotic contact sequences, whose gradient describes the objective only over a tiny
+    neighbourhood) set the sign of the batch mean. Measured on ``configs/tune.toml``
+    (1,024 scenarios; cosine of four 256-scenario batch gradients with the central secant of
+    the exact objective over ±0.05 in z, on the same scenarios):
+
+    =======================  =====================  ==========  ==========  =========
+    M, λ_n, F_n, ξ_max       norm median/90 %/max   plain mean  clip 90 %   clip 50 %
+    =======================  =====================  ==========  ==========  =========
+    2, 0.5, 45, 0.5 (paper)  0.58 / 3.9 / 7.1e4     −0.68–0.81  0.89–0.97   0.79–0.83
+    0.6, 0.5, 22, 0.9        1.0 / 4.9 / 2.6e3      −0.97–0.28  0.79–0.91   0.90–0.92
+    0.3, 0.5, 21, 0.97       0.79 / 1,200 / 1.1e11  −0.98–0.85  −0.96–0.99  0.63–0.78
+    =======================  =====================  ==========  ==========  =========
+
+    Near the optimum (the last row: a light, fast law) more than a tenth of the scenarios are
+    chaotic (norms up to 1e11), so a 90 % clip lets them through; clipped at the median
+    (``scenario_clip = 0.5``, the default) every batch pointed downhill at all three points.
 
     So: the per-scenario Jacobian J (N, G) of the costs in forward mode (one tangent per tuned
     gain), the scenario weights w = ∂ aggregate / ∂ costs (1/N for the mean; CVaR: the worst
