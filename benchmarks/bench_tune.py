@@ -69,21 +69,17 @@ def _run(config, method, steps, seed, eval_every, population, out):
             "gains_after": report["gains_after"]}
 
 
-def test_costs(config, gains: dict, count: int, seed: int, evaluate=None):
-    """Per-scenario costs (N,) of ``gains`` (eval mode) on an independent scenario set:
-    ``count`` scenarios from a seed stream that neither the minibatches nor the held-out
-    set use."""
-    import jax
-
+def test_costs(config, gains: dict, count: int, seed: int, evaluate):
+    """Per-scenario costs (N,) of ``gains`` on an independent scenario set: ``count``
+    scenarios from a seed stream that neither the minibatches nor the held-out set use.
+    evaluate: the jitted eval-mode objective (:func:`jaxslide.tune.tuner.make_objective`)."""
     from jaxslide.tune import gains as gain_map
-    from jaxslide.tune.tuner import (TEST_STREAM, _eval_params, eval_sim, make_objective,
-                                     scenario_stream)
+    from jaxslide.tune.tuner import TEST_STREAM, scenario_stream
 
     names = config.settings.gains
     base = config.run.params.controller.sliding.replace(**{n: gains[n] for n in names})
-    z = jax.numpy.asarray(gain_map.to_unconstrained(base, names))
+    z = gain_map.to_unconstrained(base, names)
     config = dataclasses.replace(config, settings=dataclasses.replace(config.settings, seed=seed))
-    evaluate = evaluate or jax.jit(make_objective(config, _eval_params(config), eval_sim(config)))
     return np.asarray(evaluate(z, scenario_stream(config, TEST_STREAM, count))[1][0], float)
 
 
@@ -111,11 +107,10 @@ def test_comparison(config, adam, cmaes, count: int, seed: int, evaluate) -> dic
                   None)
     resolved = next((c["rollouts"] for c in curve if c["rollouts"]
                      and c["difference"] <= RESOLUTION * c["standard_error"]), None)
+    # The last point that changed the selection is the selection: adam's best gains.
     return {"scenarios": count,
             "start": float(test_costs(config, start, count, seed, evaluate).mean()),
-            "adam": paired(test_costs(config, adam["best_gains"], count, seed, evaluate),
-                           reference)["objective"],
-            "cmaes": float(reference.mean()), "adam_curve": curve,
+            "adam": curve[-1]["objective"], "cmaes": float(reference.mean()), "adam_curve": curve,
             "adam_rollouts_to_cmaes": strict,
             "adam_rollouts_to_cmaes_within_resolution": resolved,
             "rollout_ratio": cmaes["rollouts"] / strict if strict else None,

@@ -82,6 +82,7 @@ def test_bench_tune_quick_writes_the_json(tmp_path):
     improved = [p for p in row["adam"]["curve"] if p["improved"]]
     assert [c["rollouts"] for c in test["adam_curve"]] == [p["rollouts"] for p in improved]
     assert test["adam_curve"][0]["rollouts"] == 0
+    assert improved[-1]["gains"] == row["adam"]["best_gains"]  # the last change: the result
     assert abs(test["adam_curve"][0]["objective"] - test["start"]) < 1e-5
     for c in test["adam_curve"]:
         assert abs(c["difference"] - (c["objective"] - test["cmaes"])) < 1e-5
