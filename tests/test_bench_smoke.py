@@ -115,3 +115,48 @@ def test_bench_tune_paired_comparison_by_hand():
     result = paired([1.0, 2.0, 3.0, 4.0], [0.0, 2.0, 2.0, 5.0])
     assert result["objective"] == 2.5 and result["difference"] == 0.25
     assert abs(result["standard_error"] - np.sqrt(2.75 / 3) / 2) < 1e-12
+
+
+#: gradient_quality's NumPy clip against the tuner's clipped gradient (float32, forward mode).
+CLIP_RTOL, CLIP_ATOL = 1e-4, 1e-7
+
+
+def test_gradient_quality_clip_is_the_tuners_clipped_gradient():
+    import jax
+    import jax.numpy as jnp
+
+    from jaxslide.control.sliding_ds import SlidingDSGains
+    from jaxslide.tune import gains as gain_map
+    from jaxslide.tune import tuner
+
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    from gradient_quality import clip_mean
+
+    config = tuner.tune_config_from_dict({"simulation": {"horizon": 2.0},
+                                          "scenarios": {"count": 8, "seed": 2},
+                                          "tune": {"scenario_clip": 0.5}})
+    scenarios = tuner.minibatch(config, 0)
+    z = jnp.asarray(gain_map.to_unconstrained(SlidingDSGains(), config.settings.gains))
+    params, sim = tuner._train_params(config), tuner.eval_sim(config)
+    _, g = jax.jit(tuner.clipped_gradient(config, params, sim))(z, scenarios)
+    f = tuner.make_objective(config, params, sim)
+    jac = np.asarray(jax.jit(jax.jacfwd(lambda z: f(z, scenarios)[1][0]))(z), float)
+    norm = np.linalg.norm(jac, axis=1)
+    assert np.any(norm > np.quantile(norm, 0.5) * (1 + 1e-6))  # the clip is active
+    np.testing.assert_allclose(clip_mean(jac, 0.5), np.asarray(g), rtol=CLIP_RTOL,
+                               atol=CLIP_ATOL)
+    np.testing.assert_allclose(clip_mean(jac, 1.0), jac.mean(axis=0), rtol=1e-12)
+
+
+def test_gradient_quality_writes_the_json(tmp_path):
+    out = tmp_path / "gq.json"
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks" / "gradient_quality.py"), "--count", "4",
+         "--batches", "2", "--horizon", "0.5", "--points", "2,0.5,45,0.5", "--json", str(out)],
+        cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    (point,) = json.loads(out.read_text())["points"]
+    assert set(point["estimates"]) == {"plain mean", "clip 0.9", "clip 0.5"}
+    for e in point["estimates"].values():
+        assert len(e["batch_cosines_exact"]) == 2 and abs(e["cosine_exact"]) <= 1 + 1e-9
