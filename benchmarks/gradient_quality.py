@@ -12,6 +12,10 @@ objective; ``tests/test_bench_smoke.py`` checks it against ``clipped_gradient``)
 
     python benchmarks/gradient_quality.py --json benchmarks/results/gradient_quality_cpu.json
     python benchmarks/gradient_quality.py --count 8 --batches 2 --horizon 0.5 --points 2,0.5,45,0.5
+
+With ``--values-only`` it only scores the objective at each point (exact and smooth mode), e.g.
+on the tuner's held-out set (``--stream 2147483647 --count 2048``); the points are taken
+exactly, not BOUND_MARGIN inside the ranges as the tuner's start is.
 """
 
 from __future__ import annotations
@@ -32,8 +36,8 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 from bench_sim import device_info, versions  # noqa: E402
 from jaxslide.tune import gains as gain_map  # noqa: E402
-from jaxslide.tune.tuner import (_eval_params, _train_params, eval_sim,  # noqa: E402
-                                 load_tune_config, make_objective, scenario_stream)
+from jaxslide.tune.tuner import (HELD_OUT_STREAM, _eval_params, _train_params,  # noqa: E402
+                                 eval_sim, load_tune_config, make_objective, scenario_stream)
 
 #: The points of the README's table: the paper's gains, on the way, near the optimum.
 DEFAULT_POINTS = ("2,0.5,45,0.5", "0.6,0.5,22,0.9", "0.3,0.5,21,0.97")
@@ -54,15 +58,20 @@ def cosine(a, b) -> float:
     return float(np.dot(a, b) / (np.linalg.norm(a) * np.linalg.norm(b)))
 
 
-def measure(config, point, count: int, batches: int, delta: float, quantiles) -> dict:
+def measure(config, point, count: int, batches: int, delta: float, quantiles,
+            stream: int = STREAM, values_only: bool = False) -> dict:
     names = config.settings.gains
     base = config.run.params.controller.sliding.replace(**dict(zip(names, point)))
-    z = jnp.asarray(gain_map.to_unconstrained(base, names))
-    scenarios = scenario_stream(config, STREAM, count)
+    z = jnp.asarray(gain_map.to_unconstrained(base, names, margin=0.0))  # the point exactly
+    scenarios = scenario_stream(config, stream, count)
     sim = eval_sim(config)
     train = make_objective(config, _train_params(config), sim)
     exact = jax.jit(lambda z, sc: make_objective(config, _eval_params(config), sim)(z, sc)[0])
     smooth = jax.jit(lambda z, sc: train(z, sc)[0])
+    values = {"objective_exact": float(exact(z, scenarios)),
+              "objective_smooth": float(smooth(z, scenarios))}
+    if values_only:
+        return {"gains": dict(zip(names, map(float, point))), **values}
 
     @jax.jit
     def jacobian(z, sc):
@@ -88,7 +97,7 @@ def measure(config, point, count: int, batches: int, delta: float, quantiles) ->
                        "cosine_exact": cosine(g, secants["exact"]),
                        "cosine_smooth": cosine(g, secants["smooth"]),
                        "batch_cosines_exact": per_batch}
-    return {"gains": dict(zip(names, map(float, point))), "z": np.asarray(z).tolist(),
+    return {"gains": dict(zip(names, map(float, point))), **values, "z": np.asarray(z).tolist(),
             "norm_quantiles": dict(zip(("50", "90", "99", "max"),
                                        np.quantile(norm, [0.5, 0.9, 0.99, 1.0]).tolist())),
             "secant_exact": secants["exact"].tolist(),
@@ -106,6 +115,11 @@ def main(argv=None):
     parser.add_argument("--delta", type=float, default=0.05, help="secant half-step in z")
     parser.add_argument("--quantiles", type=float, nargs="+", default=[1.0, 0.9, 0.5])
     parser.add_argument("--horizon", type=float, help="override the horizon [s]")
+    parser.add_argument("--stream", type=int, default=STREAM,
+                        help=f"scenario seed stream ({HELD_OUT_STREAM}: the tuner's held-out "
+                             f"set, with --count = its eval_count)")
+    parser.add_argument("--values-only", action="store_true",
+                        help="only the exact and smooth objectives at each point")
     parser.add_argument("--json", help="write the report here")
     args = parser.parse_args(argv)
     config = load_tune_config(args.config)
@@ -118,8 +132,13 @@ def main(argv=None):
         point = [float(v) for v in text.split(",")]
         if len(point) != len(names):
             parser.error(f"--points {text}: give {len(names)} values ({', '.join(names)})")
-        r = measure(config, point, args.count, args.batches, args.delta, args.quantiles)
+        r = measure(config, point, args.count, args.batches, args.delta, args.quantiles,
+                    args.stream, args.values_only)
         results.append(r)
+        print(f"gains {text}: objective exact {r['objective_exact']:.4f}, smooth "
+              f"{r['objective_smooth']:.4f}", flush=True)
+        if args.values_only:
+            continue
         q = r["norm_quantiles"]
         print(f"gains {text}: norms median {q['50']:.3g}, 90 % {q['90']:.3g}, "
               f"max {q['max']:.3g} ({r['seconds']:.0f} s)", flush=True)
@@ -132,7 +151,7 @@ def main(argv=None):
               "versions": versions(),
               "config": {"file": args.config, "tuned": list(names), "count": args.count,
                          "batches": args.batches, "delta": args.delta,
-                         "horizon": config.run.sim.horizon, "stream": STREAM,
+                         "horizon": config.run.sim.horizon, "stream": args.stream,
                          "temperature": float(config.run.params.controller.temperature)},
               "points": results}
     if args.json:

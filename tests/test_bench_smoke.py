@@ -160,3 +160,12 @@ def test_gradient_quality_writes_the_json(tmp_path):
     assert set(point["estimates"]) == {"plain mean", "clip 0.9", "clip 0.5"}
     for e in point["estimates"].values():
         assert len(e["batch_cosines_exact"]) == 2 and abs(e["cosine_exact"]) <= 1 + 1e-9
+    # --values-only: the same objectives, nothing else.
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks" / "gradient_quality.py"), "--count", "4",
+         "--horizon", "0.5", "--values-only", "--points", "2,0.5,45,0.5", "--json", str(out)],
+        cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    (values,) = json.loads(out.read_text())["points"]
+    assert set(values) == {"gains", "objective_exact", "objective_smooth"}
+    assert values["objective_exact"] == point["objective_exact"]

@@ -40,6 +40,17 @@ def test_reparametrisation_stays_in_range_and_round_trips():
         else:
             expected = np.clip(v, lo + margin * (hi - lo), hi - margin * (hi - lo))
         assert abs(float(getattr(back, n)) - expected) < 1e-4 * (hi - lo), n
+    # With margin 0 a gain on its bound maps to it exactly (the tuner's start stays inside).
+    corner = base.replace(virtual_mass=0.2, normal_damping=0.0, force_limit=20.0,
+                          max_contact_speed=1.0)
+    tuned = gain_map.DEFAULT_TUNED
+    exact = gain_map.from_unconstrained(
+        jnp.asarray(gain_map.to_unconstrained(corner, tuned, margin=0.0)), base, tuned)
+    inside = gain_map.from_unconstrained(
+        jnp.asarray(gain_map.to_unconstrained(corner, tuned)), base, tuned)
+    for n in tuned:
+        assert abs(float(getattr(exact, n)) - float(getattr(corner, n))) < 1e-5, n
+        assert float(getattr(inside, n)) != float(getattr(corner, n)), n
     # The virtual mass is log-scaled: the paper's M = 2 kg is the middle of [0.2, 20] kg.
     assert abs(float(gain_map.unit(z[names.index("virtual_mass")])) - 0.5) < 1e-9
     assert abs(float(gain_map.from_unconstrained(

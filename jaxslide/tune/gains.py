@@ -14,10 +14,11 @@ F_r is kept at min(F_r, F_a) so the hysteresis stays well-formed.
 
 The virtual mass (:data:`LOG_SCALED`) is scaled logarithmically instead, g = lo (hi / lo)^u(z):
 its range spans two decades, it acts through 1/M (the law's step is T_s / M times the force
-error), and the objective changes by as much between 0.2 and 0.3 kg as between 0.45 and
-1.2 kg (exact objective of ``configs/tune.toml`` on 1,024 scenarios with λ_n = 0.01 kg/s,
-F_n = 20 N and ξ_max = 1 m/s: 8.006, 8.119, 8.165, 8.300). On a linear scale that first
-step is 0.005 of the range, less than one Adam step in z near the bound, and in
+error), and the objective's slope is about uniform in log M: 0.14 per unit of ln M over
+0.2–0.3 kg and over 0.45–1.2 kg (exact objective of ``configs/tune.toml`` on 1,024
+scenarios with λ_n = 0.01 kg/s, F_n = 20 N and ξ_max = 1 m/s: 8.056, 8.115, 8.160, 8.297 at
+0.2, 0.3, 0.45, 1.2 kg; ``benchmarks/results/objective_scan_m_cpu.json``). On a linear
+scale 0.2–0.3 kg is 0.005 of the range, less than one Adam step in z near the bound, and in
 ``make demo`` the iterate's M wandered between 0.22 and 0.88 kg with the minibatch noise.
 The paper's M = 2 kg sits at u = 1/2 of the log scale.
 
@@ -70,8 +71,8 @@ def _activation(gains: SlidingDSGains, names, values):
     return gains.activation_force
 
 
-def to_unconstrained(gains: SlidingDSGains, names) -> np.ndarray:
-    """(len(names),) z with from_unconstrained(z) = gains (clipped BOUND_MARGIN inside)."""
+def to_unconstrained(gains: SlidingDSGains, names, margin: float = BOUND_MARGIN) -> np.ndarray:
+    """(len(names),) z with from_unconstrained(z) = gains (clipped ``margin`` inside)."""
     names = tuple(names)
     value = np.array([float(getattr(gains, n)) for n in names])
     fa = float(_activation(gains, names, value))
@@ -82,7 +83,7 @@ def to_unconstrained(gains: SlidingDSGains, names) -> np.ndarray:
             u = np.log(max(v, lo) / lo) / np.log(hi / lo)
         else:
             u = (v - lo) / (hi - lo)
-        z.append(from_unit(u))
+        z.append(from_unit(u, margin))
     return np.array(z)
 
 
@@ -93,9 +94,9 @@ def _gain(name, u, lo, hi):
     return lo + (hi - lo) * u
 
 
-def from_unit(u) -> np.ndarray:
-    """z with u(z) = u, for u in [0, 1] (clipped BOUND_MARGIN inside): z = arcsin(2u − 1)."""
-    u = np.clip(np.asarray(u, float), BOUND_MARGIN, 1.0 - BOUND_MARGIN)
+def from_unit(u, margin: float = BOUND_MARGIN) -> np.ndarray:
+    """z with u(z) = u, for u in [0, 1] (clipped ``margin`` inside): z = arcsin(2u − 1)."""
+    u = np.clip(np.asarray(u, float), margin, 1.0 - margin)
     return np.arcsin(2.0 * u - 1.0)
 
 
