@@ -28,7 +28,6 @@ Timing: median wall time over ``--repeats`` calls after a warm-up call, with
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import statistics
 import sys
@@ -44,7 +43,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "deploy"))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from bench_sim import device_info, versions  # noqa: E402
+from bench_sim import device_info, versions, write_json  # noqa: E402
 from jaxslide.estimation import lstm  # noqa: E402
 
 DEFAULT_BATCHES = (1, 64, 1024, 16384)
@@ -222,10 +221,7 @@ def main(argv=None):
     for r in report["loop"]:
         print(f"{r['name']:<20} {r['batch']:>6} {r['steps_per_s']:>11.4g} steps/s (closed loop)")
     if args.json:
-        path = Path(args.json)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(report, indent=2) + "\n")
-        print(f"wrote {path}")
+        write_json(args.json, report)
 
 
 if __name__ == "__main__":

@@ -101,6 +101,15 @@ def versions() -> dict:
     }
 
 
+def write_json(path, report: dict, indent: int = 2) -> Path:
+    """Write a benchmark's report to ``path`` (parents created) and say so."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(report, indent=indent) + "\n")
+    print(f"wrote {path}", flush=True)
+    return path
+
+
 def device_memory_stats():
     try:
         stats = jax.devices()[0].memory_stats()
@@ -368,9 +377,7 @@ def main(argv=None) -> dict:
     print(f"batched forward at batch {report['largest_batch']} vs baseline: "
           f"{report['speedup_vs_baseline']:.1f}x")
     if args.json is not None:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(report, indent=2) + "\n")
-        print(f"wrote {args.json}")
+        write_json(args.json, report)
     return report
 
 

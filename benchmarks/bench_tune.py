@@ -37,7 +37,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import numpy as np  # noqa: E402
-from bench_sim import device_info, versions  # noqa: E402
+from bench_sim import device_info, versions, write_json  # noqa: E402
 from jaxslide.tune.tuner import load_tune_config, tune  # noqa: E402
 
 #: On the test set, Adam "reaches" CMA-ES within resolution when its mean cost exceeds
@@ -211,10 +211,7 @@ def write_report(args, config, seeds):
         "seeds": seeds,
     }
     if args.json:
-        path = Path(args.json)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(report, indent=1) + "\n")
-        print(f"wrote {path}", flush=True)
+        write_json(args.json, report, indent=1)
 
 
 if __name__ == "__main__":

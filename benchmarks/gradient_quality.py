@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import sys
 import time
 from pathlib import Path
@@ -34,7 +33,7 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-from bench_sim import device_info, versions  # noqa: E402
+from bench_sim import device_info, versions, write_json  # noqa: E402
 from jaxslide.tune import gains as gain_map  # noqa: E402
 from jaxslide.tune.tuner import (HELD_OUT_STREAM, _eval_params, _train_params,  # noqa: E402
                                  eval_sim, load_tune_config, make_objective, scenario_stream)
@@ -155,10 +154,7 @@ def main(argv=None):
                          "temperature": float(config.run.params.controller.temperature)},
               "points": results}
     if args.json:
-        path = Path(args.json)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(report, indent=1) + "\n")
-        print(f"wrote {path}")
+        write_json(args.json, report, indent=1)
 
 
 if __name__ == "__main__":
