@@ -20,6 +20,13 @@ error). ``test.adam_rollouts_to_cmaes``: the first point no worse than CMA-ES th
 
     python benchmarks/bench_tune.py --json benchmarks/results/bench_tune_cpu.json
     python benchmarks/bench_tune.py --quick --json /tmp/t.json      # smoke run
+
+``--rescore REPORT`` runs no tuning: it redoes the test-set comparison of each seed of an
+earlier report on ``--test-count`` scenarios, to resolve differences smaller than the first
+test set could:
+
+    python benchmarks/bench_tune.py --rescore benchmarks/results/bench_tune_h100.json \
+        --test-count 131072 --json benchmarks/results/bench_tune_h100_rescore.json
 """
 
 from __future__ import annotations
@@ -117,6 +124,21 @@ def test_comparison(config, adam, cmaes, count: int, seed: int, evaluate) -> dic
             "rollout_ratio_within_resolution": cmaes["rollouts"] / resolved if resolved else None}
 
 
+def rescore(config, report: dict, count: int, evaluate) -> list[dict]:
+    """:func:`test_comparison` of each seed in an earlier ``report`` on ``count`` test
+    scenarios of that seed (Adam's selections along its curve against CMA-ES's final)."""
+    rows = []
+    for row in report["seeds"]:
+        t = test_comparison(config, row["adam"], row["cmaes"], count, row["seed"], evaluate)
+        rows.append({"seed": row["seed"], "test": t})
+        print(f"seed {row['seed']}: test set ({count}): adam {t['adam']:.4f}, cmaes "
+              f"{t['cmaes']:.4f}, difference {t['adam_curve'][-1]['difference']:+.4f} ± "
+              f"{t['adam_curve'][-1]['standard_error']:.4f} (1 SE); adam's selection reaches "
+              f"cmaes' after {t['adam_rollouts_to_cmaes']} rollouts, within {RESOLUTION:g} SE "
+              f"after {t['adam_rollouts_to_cmaes_within_resolution']}", flush=True)
+    return rows
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--config", default=str(ROOT / "configs" / "tune.toml"))
@@ -131,6 +153,9 @@ def main(argv=None):
     parser.add_argument("--test-count", type=int, default=2048,
                         help="independent test scenarios for each method's best gains (0: none)")
     parser.add_argument("--quick", action="store_true", help="smoke run: tiny batches")
+    parser.add_argument("--rescore", metavar="REPORT",
+                        help="no tuning: redo REPORT's test-set comparison on --test-count "
+                             "scenarios")
     parser.add_argument("--json", help="write the report here")
     args = parser.parse_args(argv)
     if args.quick:
@@ -152,6 +177,19 @@ def main(argv=None):
 
     from jaxslide.tune.tuner import _eval_params, eval_sim, make_objective
     evaluate = jax.jit(make_objective(config, _eval_params(config), eval_sim(config)))
+    if args.rescore:
+        earlier = json.loads(Path(args.rescore).read_text())
+        if earlier["config"]["horizon"] != config.run.sim.horizon:
+            parser.error(f"--rescore: {args.rescore} has horizon {earlier['config']['horizon']} "
+                         f"s, this config {config.run.sim.horizon} s (pass --horizon)")
+        rows = rescore(config, earlier, args.test_count, evaluate)
+        if args.json:
+            write_json(args.json, {"benchmark": "jaxslide.tune gradient vs CMA-ES, rescored",
+                                   "device": device_info(), "versions": versions(),
+                                   "report": args.rescore, "test_count": args.test_count,
+                                   "config": earlier["config"],
+                                   "seeds": rows}, indent=1)
+        return
     seeds = []
     for seed in args.seeds:
         with tempfile.TemporaryDirectory() as tmp:

@@ -88,6 +88,25 @@ def test_bench_tune_quick_writes_the_json(tmp_path):
         assert abs(c["difference"] - (c["objective"] - test["cmaes"])) < 1e-5
         assert np.isfinite(c["standard_error"]) and c["standard_error"] >= 0
 
+    # --rescore on the same test set (same seed and size) redoes that comparison exactly.
+    again = tmp_path / "rescore.json"
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks" / "bench_tune.py"), "--quick", "--rescore",
+         str(out), "--json", str(again)], cwd=ROOT, env=env, capture_output=True, text=True,
+        timeout=300)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    (redone,) = json.loads(again.read_text())["seeds"]
+    assert redone["seed"] == row["seed"]
+    for key in ("start", "adam", "cmaes"):
+        assert abs(redone["test"][key] - test[key]) < 1e-5, key
+    assert [c["rollouts"] for c in redone["test"]["adam_curve"]] == \
+        [c["rollouts"] for c in test["adam_curve"]]
+    # A report made at another horizon is refused, naming both.
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks" / "bench_tune.py"), "--rescore", str(out)],
+        cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
+    assert proc.returncode != 0 and "horizon 1.0 s, this config 10.0 s" in proc.stderr
+
 
 def test_bench_sim_splits_batches_over_two_cpu_devices(tmp_path):
     out = tmp_path / "bench2.json"
