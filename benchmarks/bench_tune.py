@@ -131,12 +131,18 @@ def rescore(config, report: dict, count: int, evaluate) -> list[dict]:
     for row in report["seeds"]:
         t = test_comparison(config, row["adam"], row["cmaes"], count, row["seed"], evaluate)
         rows.append({"seed": row["seed"], "test": t})
-        print(f"seed {row['seed']}: test set ({count}): adam {t['adam']:.4f}, cmaes "
-              f"{t['cmaes']:.4f}, difference {t['adam_curve'][-1]['difference']:+.4f} ± "
-              f"{t['adam_curve'][-1]['standard_error']:.4f} (1 SE); adam's selection reaches "
-              f"cmaes' after {t['adam_rollouts_to_cmaes']} rollouts, within {RESOLUTION:g} SE "
-              f"after {t['adam_rollouts_to_cmaes_within_resolution']}", flush=True)
+        print_test(row["seed"], t)
     return rows
+
+
+def print_test(seed: int, t: dict):
+    """One line for a seed's :func:`test_comparison`."""
+    last = t["adam_curve"][-1]
+    print(f"seed {seed}: independent test set ({t['scenarios']}): start {t['start']:.4f}, "
+          f"adam {t['adam']:.4f}, cmaes {t['cmaes']:.4f}, difference "
+          f"{last['difference']:+.4f} ± {last['standard_error']:.4f} (1 SE); adam's selection "
+          f"reaches cmaes' after {t['adam_rollouts_to_cmaes']} rollouts, within "
+          f"{RESOLUTION:g} SE after {t['adam_rollouts_to_cmaes_within_resolution']}", flush=True)
 
 
 def main(argv=None):
@@ -204,12 +210,7 @@ def main(argv=None):
                "rollout_ratio": (cmaes["rollouts"] / reach) if reach else None}
         if args.test_count:
             row["test"] = test_comparison(config, adam, cmaes, args.test_count, seed, evaluate)
-            t = row["test"]
-            print(f"seed {seed}: independent test set ({args.test_count}): start "
-                  f"{t['start']:.4f}, adam {t['adam']:.4f}, cmaes {t['cmaes']:.4f}; adam's "
-                  f"selection reaches cmaes' after {t['adam_rollouts_to_cmaes']} rollouts, "
-                  f"within {RESOLUTION:g} SE after "
-                  f"{t['adam_rollouts_to_cmaes_within_resolution']}", flush=True)
+            print_test(seed, row["test"])
         seeds.append(row)
         write_report(args, config, seeds)  # after every seed: a cut-off run keeps its seeds
         ratio = "not reached" if reach is None else f"{row['rollout_ratio']:.1f}x"
