@@ -1,4 +1,6 @@
-"""Smoke run of the simulator benchmark: ``benchmarks/bench_sim.py --quick`` writes its JSON."""
+"""Smoke runs of the benchmark scripts (``benchmarks/*.py``, small sizes): each writes its JSON,
+whose fields are checked against each other; the pieces they share with the library are
+checked against it or by hand."""
 
 import json
 import os
@@ -10,13 +12,23 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 
+#: Two values of one report (or of a report and its --rescore), as written to JSON.
+REPORT_ATOL = 1e-5
+
+
+def run_benchmark(script: str, *args, timeout: float = 300, drop_env=()):
+    """``python benchmarks/<script> args`` from the repository root, output captured;
+    ``drop_env``: environment variables not passed on."""
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    for name in drop_env:
+        env.pop(name, None)
+    return subprocess.run([sys.executable, str(ROOT / "benchmarks" / script), *map(str, args)],
+                          cwd=ROOT, env=env, capture_output=True, text=True, timeout=timeout)
+
 
 def test_bench_sim_quick_writes_the_json(tmp_path):
     out = tmp_path / "bench.json"
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    proc = subprocess.run(
-        [sys.executable, str(ROOT / "benchmarks" / "bench_sim.py"), "--quick", "--json", str(out)],
-        cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    proc = run_benchmark("bench_sim.py", "--quick", "--json", out)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     report = json.loads(out.read_text())
 
@@ -38,10 +50,7 @@ def test_bench_sim_quick_writes_the_json(tmp_path):
 
 def test_bench_estimator_quick_writes_the_json(tmp_path):
     out = tmp_path / "bench_estimator.json"
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    proc = subprocess.run(
-        [sys.executable, str(ROOT / "benchmarks" / "bench_estimator.py"), "--quick", "--json",
-         str(out)], cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    proc = run_benchmark("bench_estimator.py", "--quick", "--json", out)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     report = json.loads(out.read_text())
     assert {"platform", "device_kind", "cpu_count"} <= set(report["device"])
@@ -59,10 +68,7 @@ def test_bench_estimator_quick_writes_the_json(tmp_path):
 
 def test_bench_tune_quick_writes_the_json(tmp_path):
     out = tmp_path / "bench_tune.json"
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    proc = subprocess.run(
-        [sys.executable, str(ROOT / "benchmarks" / "bench_tune.py"), "--quick", "--json",
-         str(out)], cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    proc = run_benchmark("bench_tune.py", "--quick", "--json", out)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     report = json.loads(out.read_text())
     assert {"platform", "device_kind"} <= set(report["device"])
@@ -83,46 +89,36 @@ def test_bench_tune_quick_writes_the_json(tmp_path):
     assert [c["rollouts"] for c in test["adam_curve"]] == [p["rollouts"] for p in improved]
     assert test["adam_curve"][0]["rollouts"] == 0
     assert improved[-1]["gains"] == row["adam"]["best_gains"]  # the last change: the result
-    assert abs(test["adam_curve"][0]["objective"] - test["start"]) < 1e-5
+    assert abs(test["adam_curve"][0]["objective"] - test["start"]) < REPORT_ATOL
     for c in test["adam_curve"]:
-        assert abs(c["difference"] - (c["objective"] - test["cmaes"])) < 1e-5
+        assert abs(c["difference"] - (c["objective"] - test["cmaes"])) < REPORT_ATOL
         assert np.isfinite(c["standard_error"]) and c["standard_error"] >= 0
 
     # --rescore on the same test set (same seed and size) redoes that comparison exactly.
     again = tmp_path / "rescore.json"
-    proc = subprocess.run(
-        [sys.executable, str(ROOT / "benchmarks" / "bench_tune.py"), "--quick", "--rescore",
-         str(out), "--json", str(again)], cwd=ROOT, env=env, capture_output=True, text=True,
-        timeout=300)
+    proc = run_benchmark("bench_tune.py", "--quick", "--rescore", out, "--json", again)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     (redone,) = json.loads(again.read_text())["seeds"]
     assert redone["seed"] == row["seed"]
     for key in ("start", "adam", "cmaes"):
-        assert abs(redone["test"][key] - test[key]) < 1e-5, key
+        assert abs(redone["test"][key] - test[key]) < REPORT_ATOL, key
     assert [c["rollouts"] for c in redone["test"]["adam_curve"]] == \
         [c["rollouts"] for c in test["adam_curve"]]
     # A report made at another horizon is refused, naming both.
-    proc = subprocess.run(
-        [sys.executable, str(ROOT / "benchmarks" / "bench_tune.py"), "--rescore", str(out)],
-        cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
+    proc = run_benchmark("bench_tune.py", "--rescore", out, timeout=120)
     assert proc.returncode != 0 and "horizon 1.0 s, this config 10.0 s" in proc.stderr
 
 
 def test_bench_sim_splits_batches_over_two_cpu_devices(tmp_path):
     out = tmp_path / "bench2.json"
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    env.pop("XLA_FLAGS", None)
-    proc = subprocess.run(
-        [sys.executable, str(ROOT / "benchmarks" / "bench_sim.py"), "--quick", "--no-grad",
-         "--devices", "2", "--json", str(out)],
-        cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    proc = run_benchmark("bench_sim.py", "--quick", "--no-grad", "--devices", 2, "--json", out,
+                         drop_env=("XLA_FLAGS",))
     assert proc.returncode == 0, proc.stdout + proc.stderr
     report = json.loads(out.read_text())
     assert report["config"]["mesh_devices"] == 2
     assert all(r["forward_steps_per_s"] > 0 for r in report["results"])
-    bad = subprocess.run(
-        [sys.executable, str(ROOT / "benchmarks" / "bench_sim.py"), "--quick", "--devices", "0"],
-        cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
+    bad = run_benchmark("bench_sim.py", "--quick", "--devices", 0, timeout=120,
+                        drop_env=("XLA_FLAGS",))
     assert bad.returncode != 0 and "--devices 0" in bad.stderr
 
 
@@ -169,21 +165,16 @@ def test_gradient_quality_clip_is_the_tuners_clipped_gradient():
 
 def test_gradient_quality_writes_the_json(tmp_path):
     out = tmp_path / "gq.json"
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    proc = subprocess.run(
-        [sys.executable, str(ROOT / "benchmarks" / "gradient_quality.py"), "--count", "4",
-         "--batches", "2", "--horizon", "0.5", "--points", "2,0.5,45,0.5", "--json", str(out)],
-        cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    proc = run_benchmark("gradient_quality.py", "--count", 4, "--batches", 2, "--horizon", 0.5,
+                         "--points", "2,0.5,45,0.5", "--json", out)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     (point,) = json.loads(out.read_text())["points"]
     assert set(point["estimates"]) == {"plain mean", "clip 0.9", "clip 0.5"}
     for e in point["estimates"].values():
         assert len(e["batch_cosines_exact"]) == 2 and abs(e["cosine_exact"]) <= 1 + 1e-9
     # --values-only: the same objectives, nothing else.
-    proc = subprocess.run(
-        [sys.executable, str(ROOT / "benchmarks" / "gradient_quality.py"), "--count", "4",
-         "--horizon", "0.5", "--values-only", "--points", "2,0.5,45,0.5", "--json", str(out)],
-        cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    proc = run_benchmark("gradient_quality.py", "--count", 4, "--horizon", 0.5, "--values-only",
+                         "--points", "2,0.5,45,0.5", "--json", out)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     (values,) = json.loads(out.read_text())["points"]
     assert set(values) == {"gains", "objective_exact", "objective_smooth"}
