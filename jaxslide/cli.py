@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxslide.control.estimator import ESTIMATORS
+from jaxslide.estimation.estimators import ESTIMATORS
 from jaxslide.control.sliding_ds import CONTROLLERS
 
 

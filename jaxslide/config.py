@@ -22,7 +22,7 @@ from typing import Any
 from jaxslide.control.smooth import MODES
 from jaxslide.control.sliding_ds import (CONTROLLERS, GAIN_RANGES, SPEED_BOUNDS, ControllerParams,
                                          SlidingDSGains)
-from jaxslide.control.estimator import ESTIMATORS
+from jaxslide.estimation.estimators import ESTIMATORS
 from jaxslide.model.scenarios import ScenarioConfig, load_config, scenario_config_from_dict
 from jaxslide.simulate import SimConfig, SimParams
 from jaxslide.validate import ConfigError, check_choice, check_number, check_unknown

@@ -31,7 +31,7 @@ import jax.numpy as jnp
 from jax.sharding import PartitionSpec
 
 from jaxslide import sharding
-from jaxslide.control.estimator import check_estimator_weights, get_estimator
+from jaxslide.estimation.estimators import check_estimator_weights, get_estimator
 from jaxslide.control.planner import LinearDS, nominal_command
 from jaxslide.control.sliding_ds import ControllerParams, controller_step, init_controller_state
 from jaxslide.metrics import (MetricConfig, Metrics, finalize_metrics, init_metric_state,
@@ -48,7 +48,7 @@ BACKENDS = ("planar",)
 class SimParams:
     """Everything that may be tuned or perturbed: controller gains, plant, planner, and the
     learned estimator's weights (None for the ``ideal`` and ``raw`` estimators; see
-    :mod:`jaxslide.control.estimator`)."""
+    :mod:`jaxslide.estimation.estimators`)."""
 
     controller: ControllerParams = ControllerParams()
     plant: PlantParams = PlantParams()
@@ -62,7 +62,7 @@ class SimConfig:
 
     horizon: simulated time [s];  substeps: physics steps per control period
     latency_steps: command latency in control periods (sensing + estimation + bus)
-    estimator: name in jaxslide.control.estimator.ESTIMATORS;  backend: physics backend
+    estimator: name in jaxslide.estimation.estimators.ESTIMATORS;  backend: physics backend
     record: also return per-step trajectories (memory ∝ batch × horizon)
     remat: rematerialise each control period in the backward pass (memory ∝ horizon ×
         carry only, at about one extra forward pass)

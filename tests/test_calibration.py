@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxslide.control.geometry import BumperGeometry, contact_wrench
+from jaxslide.geometry import BumperGeometry, contact_wrench
 from jaxslide.estimation import calibration as cal
 from jaxslide.estimation.dataset import SAMPLE_RATE, load_dataset
 from jaxslide.model import planar

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxslide.control.contact import estimate_contact, wrap_angle
-from jaxslide.control.geometry import (BumperGeometry, contact_point, contact_wrench, jacobian,
+from jaxslide.geometry import (BumperGeometry, contact_point, contact_wrench, jacobian,
                                        jacobian_inverse, rigid_bumper_wrench, contact_normal,
                                        contact_tangent)
 

@@ -39,7 +39,7 @@ import numpy as np
 import pytest
 
 from jaxslide.control import contact as jcontact
-from jaxslide.control import geometry as jgeometry
+from jaxslide import geometry as jgeometry
 from jaxslide.control import sliding_ds as jsds
 from jaxslide_runtime import sliding_ds as rt
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from jaxslide.control.contact import estimate_contact
-from jaxslide.control.geometry import BumperGeometry, contact_wrench, jacobian
+from jaxslide.geometry import BumperGeometry, contact_wrench, jacobian
 from jaxslide.control.sliding_ds import (ControllerParams, RobotLimits, SlidingDSGains,
                                          apply_limits, controller_step, init_controller_state,
                                          sliding_ds_velocity)

@@ -22,7 +22,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 from jax import lax
 
-from jaxslide.control.geometry import BumperGeometry
+from jaxslide.geometry import BumperGeometry
 
 #: Below this force magnitude A = √(F_xS² + F_yS²) [N] the contact location is undefined.
 LOCATION_FORCE_THRESHOLD = 1e-3

@@ -24,7 +24,7 @@ import jax.numpy as jnp
 
 from jaxslide.control import smooth
 from jaxslide.control.contact import estimate_contact
-from jaxslide.control.geometry import (
+from jaxslide.geometry import (
     BumperGeometry,
     contact_normal,
     contact_tangent,

@@ -66,7 +66,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxslide.control.geometry import BumperGeometry, contact_wrench
+from jaxslide.geometry import BumperGeometry, contact_wrench
 from jaxslide.estimation.dataset import (DATASET_FORMAT, DATASET_VERSION, SAMPLE_RATE,
                                          CalibrationData, save_dataset)
 from jaxslide.model.params import BumperSensor, PlantParams

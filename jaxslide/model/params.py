@@ -7,7 +7,7 @@ scenario: adult/child, braced/walking/adversarial).
 
 from __future__ import annotations
 
-from jaxslide.control.geometry import BumperGeometry
+from jaxslide.geometry import BumperGeometry
 from jaxslide.pytree import pytree_dataclass
 
 #: ISO/TS 15066 (Annex A) body-model values for the lower leg (shin) and thigh.

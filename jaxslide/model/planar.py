@@ -12,7 +12,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from jaxslide.control.geometry import BumperGeometry, contact_wrench
+from jaxslide.geometry import BumperGeometry, contact_wrench
 from jaxslide.model.params import BumperSensor, PlantParams
 from jaxslide.model.scenarios import Scenarios
 from jaxslide.pytree import pytree_dataclass

@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxslide.control.geometry import QOLO_BUMPER_OFFSET, QOLO_BUMPER_RADIUS
+from jaxslide.geometry import QOLO_BUMPER_OFFSET, QOLO_BUMPER_RADIUS
 from jaxslide.model.params import ISO_SHIN_STIFFNESS
 from jaxslide.pytree import pytree_dataclass
 from jaxslide.validate import (ConfigError, check_choices, check_number, check_range,

@@ -26,12 +26,14 @@ from typing import Callable, NamedTuple
 
 import jax.numpy as jnp
 
+from jaxslide.estimation import lstm, svr
+
 
 class Estimator(NamedTuple):
     init: Callable[[object], object]
     step: Callable[[object, object, jnp.ndarray, jnp.ndarray, jnp.ndarray], tuple]
     #: The type ``SimParams.estimator`` must have (None: the estimator takes no weights).
-    weights_type: Callable[[], type] | None = None
+    weights_type: type | None = None
 
 
 def _no_state(weights):
@@ -47,36 +49,23 @@ def _raw_step(weights, state, raw, truth, noise):
 
 
 def _lstm_init(weights):
-    from jaxslide.estimation import lstm
     return lstm.empty_window(jnp.result_type(float))
 
 
 def _lstm_step(weights, window, raw, truth, noise):
-    from jaxslide.estimation import lstm
     window, estimate = lstm.lstm_step(weights, window, raw)
     return window, estimate.astype(raw.dtype)
 
 
 def _svr_step(weights, state, raw, truth, noise):
-    from jaxslide.estimation import svr
     return state, svr.predict(weights, raw).astype(raw.dtype)
-
-
-def _lstm_type():
-    from jaxslide.estimation.lstm import LSTMWeights
-    return LSTMWeights
-
-
-def _svr_type():
-    from jaxslide.estimation.svr import SVREstimator
-    return SVREstimator
 
 
 ESTIMATORS = {
     "ideal": Estimator(_no_state, _ideal_step),
     "raw": Estimator(_no_state, _raw_step),
-    "lstm": Estimator(_lstm_init, _lstm_step, _lstm_type),
-    "svr": Estimator(_no_state, _svr_step, _svr_type),
+    "lstm": Estimator(_lstm_init, _lstm_step, lstm.LSTMWeights),
+    "svr": Estimator(_no_state, _svr_step, svr.SVREstimator),
 }
 
 
@@ -88,10 +77,9 @@ def get_estimator(name: str) -> Estimator:
 
 def check_estimator_weights(name: str, weights) -> None:
     """Raise a clear error before tracing when ``weights`` does not suit estimator ``name``."""
-    estimator = get_estimator(name)
-    if estimator.weights_type is None:
+    expected = get_estimator(name).weights_type
+    if expected is None:
         return
-    expected = estimator.weights_type()
     if not isinstance(weights, expected):
         got = "no weights" if weights is None else type(weights).__name__
         raise ValueError(f"estimator {name!r} needs SimParams.estimator to be "
