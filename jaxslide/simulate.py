@@ -7,6 +7,9 @@ period: read the sensor, estimate the contact wrench, compute the planner's nomi
 run the controller, push the command through the latency queue, and integrate the physics
 ``config.substeps`` times.
 
+The physics backend, the planner and the estimator are stages chosen by name in
+:class:`SimConfig` (:mod:`jaxslide.stages`); this module does not know which one runs.
+
 Performance notes (measured on a 2-core CPU; see ``benchmarks/bench_sim.py``): on the CPU
 backend the batch is simulated in sequential sub-batches small enough that XLA keeps every
 reduction in its own loop fusions (see :data:`CPU_MAX_REDUCE_ELEMENTS`); the sensor noise of
@@ -30,18 +33,15 @@ import jax
 import jax.numpy as jnp
 from jax.sharding import PartitionSpec
 
-from jaxslide import sharding
-from jaxslide.estimation.estimators import check_estimator_weights, get_estimator
-from jaxslide.control.planner import LinearDS, nominal_command
+from jaxslide import sharding, stages
+from jaxslide.control.linear_ds import LinearDS
+from jaxslide.control.planner import PlannerView
 from jaxslide.control.sliding_ds import ControllerParams, controller_step, init_controller_state
 from jaxslide.metrics import (MetricConfig, Metrics, finalize_metrics, init_metric_state,
                               update_metric_state)
-from jaxslide.model import planar
 from jaxslide.model.params import PlantParams
 from jaxslide.model.scenarios import Scenarios
 from jaxslide.pytree import pytree_dataclass
-
-BACKENDS = ("planar",)
 
 
 @pytree_dataclass
@@ -62,7 +62,8 @@ class SimConfig:
 
     horizon: simulated time [s];  substeps: physics steps per control period
     latency_steps: command latency in control periods (sensing + estimation + bus)
-    estimator: name in jaxslide.estimation.estimators.ESTIMATORS;  backend: physics backend
+    estimator, backend, planner: stage names (:mod:`jaxslide.stages`): the contact estimator,
+        the physics backend and the high-level planner
     record: also return per-step trajectories (memory ∝ batch × horizon)
     remat: rematerialise each control period in the backward pass (memory ∝ horizon ×
         carry only, at about one extra forward pass)
@@ -73,6 +74,7 @@ class SimConfig:
     latency_steps: int = 3
     estimator: str = "ideal"
     backend: str = "planar"
+    planner: str = "linear_ds"
     record: bool = False
     remat: bool = False
     metrics: MetricConfig = MetricConfig()
@@ -84,9 +86,7 @@ class SimConfig:
             raise ValueError(f"substeps = {self.substeps} is outside the allowed range [1, 64]")
         if not 0 <= self.latency_steps <= 100:
             raise ValueError(f"latency_steps = {self.latency_steps} is outside [0, 100]")
-        if self.backend not in BACKENDS:
-            raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
-        get_estimator(self.estimator)
+        stages.check_names(self.backend, self.planner, self.estimator)
 
     def steps(self, time_step: float) -> int:
         return int(round(self.horizon / time_step))
@@ -123,27 +123,42 @@ class SimResult:
     trajectory: Trajectory | None = None
 
 
-def _tracked_point(params: SimParams, pose):
-    heading = jnp.stack([jnp.cos(pose[2]), jnp.sin(pose[2])])
-    return pose[:2] + params.planner.lookahead * heading
-
-
 #: Physics sub-steps are unrolled when there are at most this many and ``config.remat`` is
 #: off (XLA then fuses across sub-steps: ~7 % faster forward on CPU). With remat (the gradient
 #: configuration) the rolled loop is kept: its backward pass compiles to faster code.
 MAX_UNROLLED_SUBSTEPS = 8
 
 
+def planner_view(scenario: Scenarios, ped_position, ped_velocity) -> PlannerView:
+    """What the planner sees of ``scenario`` with the pedestrians at ``ped_position``,
+    ``ped_velocity`` (P, 2)."""
+    return PlannerView(attractor=scenario.attractor, max_speed=scenario.nominal_speed,
+                       ped_position=ped_position, ped_velocity=ped_velocity,
+                       ped_radius=scenario.ped_radius)
+
+
+def start_distance(params: SimParams, scenarios: Scenarios, config: SimConfig) -> jnp.ndarray:
+    """(N,) distance from the planner's tracked point to the attractor at t = 0 [m] (the
+    scale of the ``progress`` metric)."""
+    point = stages.get_planner(config.planner).tracked_point
+    start = jax.vmap(point, in_axes=(None, 0))(params.planner, scenarios.robot_pose)
+    return jnp.linalg.norm(scenarios.attractor - start, axis=-1)
+
+
 def rollout(params: SimParams, scenario: Scenarios, config: SimConfig) -> SimResult:
     """Simulate one scenario (no batch axis). See :func:`simulate`."""
+    backend = stages.get_backend(config.backend)
+    planner = stages.get_planner(config.planner)
+    estimator = stages.get_estimator(config.estimator)
     ctrl = params.controller
     dt_control = ctrl.time_step
     dt = dt_control / config.substeps
     n_steps = config.steps(dt_control)
-    estimator = get_estimator(config.estimator)
-    plant_state = planar.init_plant_state(scenario)
-    nominal0 = nominal_command(params.planner, plant_state.pose, scenario.attractor,
-                               scenario.nominal_speed)
+    plant_state = backend.init(params.plant, scenario)
+    pose0 = scenario.robot_pose
+    nominal0 = planner.command(params.planner, pose0, jnp.zeros((), pose0.dtype),
+                               planner_view(scenario, scenario.ped_position,
+                                            scenario.ped_velocity))
     unroll = (config.substeps if config.substeps <= MAX_UNROLLED_SUBSTEPS and not config.remat
               else 1)
     carry0 = (
@@ -152,26 +167,22 @@ def rollout(params: SimParams, scenario: Scenarios, config: SimConfig) -> SimRes
         estimator.init(params.estimator),
         # The latency queue as a tuple of (2,) commands: shifting it moves no data.
         (nominal0,) * config.latency_steps,
-        init_metric_state(_tracked_point(params, plant_state.pose), scenario.attractor,
+        init_metric_state(planner.tracked_point(params.planner, pose0), scenario.attractor,
                           scenario.ped_position.shape[0]),
     )
 
     def control_period(carry, noise):
         plant_state, ctrl_state, est_state, queue, mstate = carry
-        contact = planar.contact_forces(params.plant, scenario, plant_state)
-        # The raw reading is only computed if used (by the estimator or the record).
-        raw = planar.sensor_reading(params.plant, scenario, plant_state, contact, noise)
-        truth = planar.rigid_wrench(params.plant, contact)
-        sensor_noise = jnp.stack([noise[0], noise[1], noise[5]]) * jnp.stack(
-            [params.plant.sensor.force_noise, params.plant.sensor.force_noise,
-             params.plant.sensor.moment_noise])
+        # Fields of the observation that nothing uses (the raw reading with the ideal
+        # estimator and no record) are not computed: XLA removes them.
+        obs = backend.observe(params.plant, scenario, plant_state, noise)
         # The runtime removes the sensor offset at start-up (averaging while out of contact);
         # its residual, noise / sqrt(samples), is neglected here.
-        calibrated = raw - params.plant.sensor.offset_scale * scenario.sensor_offset
-        est_state, wrench = estimator.step(params.estimator, est_state, calibrated, truth,
-                                           sensor_noise)
-        nominal = nominal_command(params.planner, plant_state.pose, scenario.attractor,
-                                  scenario.nominal_speed)
+        calibrated = obs.wrench - obs.offset
+        est_state, wrench = estimator.step(params.estimator, est_state, calibrated,
+                                           obs.true_wrench, obs.wrench_noise)
+        nominal = planner.command(params.planner, obs.pose, obs.time,
+                                  planner_view(scenario, obs.ped_position, obs.ped_velocity))
         ctrl_state, command = controller_step(ctrl, ctrl_state, wrench, nominal)
         if config.latency_steps > 0:
             applied, queue = queue[0], queue[1:] + (command,)
@@ -179,22 +190,22 @@ def rollout(params: SimParams, scenario: Scenarios, config: SimConfig) -> SimRes
             applied = command
 
         def sub(state, _):
-            return planar.physics_step(params.plant, scenario, state, applied, dt), None
+            return backend.step(params.plant, scenario, state, applied, dt), None
 
         new_plant, _ = jax.lax.scan(sub, plant_state, None, length=config.substeps,
                                     unroll=unroll)
         mstate = update_metric_state(
-            config.metrics, mstate, time=plant_state.time, dt=dt_control,
+            config.metrics, mstate, time=obs.time, dt=dt_control,
             force_limit=ctrl.sliding.force_limit, activation_force=ctrl.sliding.activation_force,
-            ped_forces=contact.normal_force, on_arc=contact.on_arc, speed=plant_state.velocity[0],
-            point=_tracked_point(params, plant_state.pose), attractor=scenario.attractor)
+            ped_forces=obs.ped_force, on_arc=obs.on_arc, speed=obs.velocity[0],
+            point=planner.tracked_point(params.planner, obs.pose), attractor=scenario.attractor)
         record = None
         if config.record:
             record = Trajectory(
-                time=plant_state.time, pose=plant_state.pose, velocity=plant_state.velocity,
-                command=command, nominal=nominal, ped_position=plant_state.ped_position,
-                ped_force=contact.normal_force, contact_angle=contact.angle, raw_wrench=raw,
-                estimated_wrench=wrench, true_wrench=truth, active=ctrl_state.active)
+                time=obs.time, pose=obs.pose, velocity=obs.velocity, command=command,
+                nominal=nominal, ped_position=obs.ped_position, ped_force=obs.ped_force,
+                contact_angle=obs.contact_angle, raw_wrench=obs.wrench,
+                estimated_wrench=wrench, true_wrench=obs.true_wrench, active=ctrl_state.active)
         return (new_plant, ctrl_state, est_state, queue, mstate), record
 
     body = jax.checkpoint(control_period) if config.remat else control_period
@@ -217,8 +228,10 @@ def rollout(params: SimParams, scenario: Scenarios, config: SimConfig) -> SimRes
 CPU_MAX_REDUCE_ELEMENTS = 4096
 
 
-def _sub_batch_size(n: int, n_pedestrians: int) -> int:
-    """Scenarios per sequential sub-batch (n: one batch) for the default backend."""
+def sub_batch_size(n: int, n_pedestrians: int) -> int:
+    """Scenarios per sequential sub-batch when a device simulates n scenarios with
+    ``n_pedestrians`` each: n (one batch) except on the CPU, where it keeps every reduction
+    under :data:`CPU_MAX_REDUCE_ELEMENTS`."""
     if jax.default_backend() != "cpu":
         return n
     # Largest per-scenario reduced arrays: (P, 2) positions; with bystanders also the (P, 3)
@@ -245,7 +258,7 @@ def _simulate_on_device(params: SimParams, scenarios: Scenarios, config: SimConf
     on the CPU in sequential sub-batches (``lax.map``; see :data:`CPU_MAX_REDUCE_ELEMENTS`)."""
     run = jax.vmap(rollout, in_axes=(None, 0, None))
     n = scenarios.nominal_speed.shape[0]
-    size = _sub_batch_size(n, scenarios.ped_position.shape[1])
+    size = sub_batch_size(n, scenarios.ped_position.shape[1])
     if size >= n:
         return run(params, scenarios, config)
     count = -(-n // size)
@@ -269,7 +282,7 @@ def simulate(params: SimParams, scenarios: Scenarios, config: SimConfig = SimCon
     (see :mod:`jaxslide.sharding`). Per scenario the results are those of one device up to
     float rounding (which depends on the batch size, as with the CPU sub-batches).
     """
-    check_estimator_weights(config.estimator, params.estimator)
+    stages.check_stages(config, params)
     mesh = sharding.simulation_mesh()
     devices = sharding.batch_devices(mesh)
     if devices == 1:

@@ -36,11 +36,11 @@ def test_sensor_noise_has_the_configured_spread():
 
 def test_sub_batch_sizes():
     if jax.default_backend() != "cpu":
-        assert sim._sub_batch_size(4096, 1) == 4096
+        assert sim.sub_batch_size(4096, 1) == 4096
         return
-    assert sim._sub_batch_size(2047, 1) == 2047  # one batch
-    assert sim._sub_batch_size(4096, 1) == 1366  # three sub-batches, two padding scenarios
-    assert sim._sub_batch_size(4096, 3) == 410  # (P, 3) wrenches: at most 455 · 9 < 4096
+    assert sim.sub_batch_size(2047, 1) == 2047  # one batch
+    assert sim.sub_batch_size(4096, 1) == 1366  # three sub-batches, two padding scenarios
+    assert sim.sub_batch_size(4096, 3) == 410  # (P, 3) wrenches: at most 455 · 9 < 4096
 
 
 @pytest.mark.parametrize("bystanders", [0, 1])
@@ -54,7 +54,7 @@ def test_sub_batches_change_nothing(monkeypatch, bystanders):
     width = 2 if bystanders == 0 else 3 * (1 + bystanders)
     monkeypatch.setattr(sim, "CPU_MAX_REDUCE_ELEMENTS", 13 * width + 1)
     monkeypatch.setattr(sim.jax, "default_backend", lambda: "cpu")
-    assert sim._sub_batch_size(37, 1 + bystanders) == 13
+    assert sim.sub_batch_size(37, 1 + bystanders) == 13
     split = sim.simulate(params, sc, cfg)
     for name in METRIC_NAMES:
         np.testing.assert_allclose(getattr(split.metrics, name), getattr(plain.metrics, name),
@@ -80,7 +80,7 @@ def test_sub_batched_gradient_matches(monkeypatch):
         p, sc, cfg))
     monkeypatch.setattr(sim, "CPU_MAX_REDUCE_ELEMENTS", 2 * 7 + 1)  # three sub-batches of 7
     monkeypatch.setattr(sim.jax, "default_backend", lambda: "cpu")
-    assert sim._sub_batch_size(20, 1) == 7
+    assert sim.sub_batch_size(20, 1) == 7
     split = jax.grad(loss)(gains, lambda p: sim.simulate(p, sc, cfg))
     for a, b in zip(jax.tree_util.tree_leaves(split), jax.tree_util.tree_leaves(plain)):
         assert np.isfinite(a)

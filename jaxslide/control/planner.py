@@ -1,33 +1,50 @@
-"""High-level planners (SPEC §5): the nominal command (v_u, ω_u) the sliding DS modulates."""
+"""The planner stage of the rollout (SPEC §5): the nominal command (v_u, ω_u) that the sliding
+DS modulates.
+
+A planner is a :class:`Planner` of two pure functions of one scenario (no batch axis), with
+its own parameter pytree (``SimParams.planner``, of the type ``params_type``):
+
+- ``tracked_point(params, pose) -> (2,)``: the point whose motion the planner commands [m],
+  in W; the metrics measure progress and lateral deviation on it (SPEC §7).
+- ``command(params, pose, time, view) -> (2,)``: the nominal (v, ω) [m/s, rad/s] at robot
+  pose (3,) and time () [s], from what the planner may see (:class:`PlannerView`).
+
+A new planner is one new file that defines its ``Planner`` and one line in
+:data:`jaxslide.stages.PLANNERS`.
+"""
 
 from __future__ import annotations
 
+from typing import Callable, NamedTuple
+
 import jax.numpy as jnp
 
-from jaxslide.control import smooth
 from jaxslide.pytree import pytree_dataclass
-
-#: Point ahead of the axle whose velocity the unicycle conversion tracks [m].
-LOOKAHEAD = 0.3
 
 
 @pytree_dataclass
-class LinearDS:
-    """Linear DS towards an attractor: ẋ_u = -K (x - x*), magnitude-limited.
+class PlannerView:
+    """What a planner may see of one scenario (P pedestrians).
 
-    gain: () K [1/s];  lookahead: () distance of the tracked point ahead of the axle [m]
+    attractor: (2,) goal in W [m];  max_speed: () nominal speed |ẋ_u| [m/s]
+    ped_position, ped_velocity: (P, 2) pedestrian centres in W [m], [m/s];
+    ped_radius: (P,) [m]
     """
 
-    gain: float = 1.0
-    lookahead: float = LOOKAHEAD
+    attractor: jnp.ndarray
+    max_speed: jnp.ndarray
+    ped_position: jnp.ndarray
+    ped_velocity: jnp.ndarray
+    ped_radius: jnp.ndarray
 
 
-def linear_ds_velocity(planner: LinearDS, position, attractor, max_speed):
-    """World-frame desired velocity (2,) [m/s] of the tracked point, |ẋ| ≤ max_speed."""
-    velocity = -planner.gain * (position - attractor)
-    norm = smooth.safe_norm(velocity)
-    scale = max_speed / jnp.maximum(norm, max_speed)
-    return velocity * scale
+class Planner(NamedTuple):
+    """A high-level planner: see the module docstring for each function's contract."""
+
+    tracked_point: Callable
+    command: Callable
+    #: The type ``SimParams.planner`` must have.
+    params_type: type
 
 
 def unicycle_command(pose, velocity_world, lookahead):
@@ -42,9 +59,6 @@ def unicycle_command(pose, velocity_world, lookahead):
     return jnp.stack([v, w])
 
 
-def nominal_command(planner: LinearDS, pose, attractor, max_speed):
-    """Nominal (v_u, ω_u) (2,) from the linear DS towards `attractor` (2,) at ≤ max_speed."""
-    c, s = jnp.cos(pose[2]), jnp.sin(pose[2])
-    point = pose[:2] + planner.lookahead * jnp.stack([c, s])
-    velocity = linear_ds_velocity(planner, point, attractor, max_speed)
-    return unicycle_command(pose, velocity, planner.lookahead)
+def look_ahead_point(pose, lookahead):
+    """The point `lookahead` [m] ahead of the axle along the heading, in W. pose: (3,) → (2,)."""
+    return pose[:2] + lookahead * jnp.stack([jnp.cos(pose[2]), jnp.sin(pose[2])])

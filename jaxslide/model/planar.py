@@ -2,7 +2,9 @@
 
 Everything is a pure function of one scenario (no batch axis; ``vmap`` adds it). The
 physics runs ``substeps`` semi-implicit Euler steps inside each 200 Hz control period so
-the stiff leg–bumper contact stays stable.
+the stiff leg–bumper contact stays stable. :data:`BACKEND` is this module as the rollout's
+physics stage (:mod:`jaxslide.model.backend`): :func:`init_plant_state`, :func:`observe`
+and :func:`physics_step`.
 
 World frame W: the floor. Robot frame R: axle midpoint, x forward (SPEC §1).
 """
@@ -13,6 +15,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxslide.geometry import BumperGeometry, contact_wrench
+from jaxslide.model.backend import Backend, Observation
 from jaxslide.model.params import BumperSensor, PlantParams
 from jaxslide.model.scenarios import Scenarios
 from jaxslide.pytree import pytree_dataclass
@@ -279,3 +282,27 @@ def physics_step(plant: PlantParams, scenario: Scenarios, state: PlantState, com
     return PlantState(pose=pose, velocity=jnp.stack([v, w]), ped_position=ped_position,
                       ped_velocity=ped_velocity, sensor=sensor, servo_integral=integral,
                       time=state.time + dt)
+
+
+def observe(plant: PlantParams, scenario: Scenarios, state: PlantState, noise) -> Observation:
+    """What the loop sees at the start of a control period (:class:`Observation`).
+
+    noise: (6,) standard-normal draws of this sample's sensor noise (F_x, F_y, F_z, M_x, M_y,
+    M_z); the reading gets them scaled by the sensor's noise levels, and the rigid-bumper
+    wrench the same (F_x, F_y, M_z) noise as ``wrench_noise``.
+    """
+    sensor = plant.sensor
+    contact = contact_forces(plant, scenario, state)
+    wrench_noise = jnp.stack([noise[0], noise[1], noise[5]]) * jnp.stack(
+        [sensor.force_noise, sensor.force_noise, sensor.moment_noise])
+    return Observation(
+        time=state.time, pose=state.pose, velocity=state.velocity,
+        wrench=sensor_reading(plant, scenario, state, contact, noise),
+        offset=sensor.offset_scale * scenario.sensor_offset,
+        true_wrench=rigid_wrench(plant, contact), wrench_noise=wrench_noise,
+        ped_force=contact.normal_force, on_arc=contact.on_arc, contact_angle=contact.angle,
+        ped_position=state.ped_position, ped_velocity=state.ped_velocity)
+
+
+BACKEND = Backend(init=lambda plant, scenario: init_plant_state(scenario), observe=observe,
+                  step=physics_step, params_type=PlantParams)

@@ -1,0 +1,61 @@
+"""The named stages of the rollout and their registries: the physics backend
+(:mod:`jaxslide.model.backend`), the high-level planner (:mod:`jaxslide.control.planner`) and
+the contact estimator (:mod:`jaxslide.estimation.estimators`).
+
+``SimConfig`` names one of each; :func:`check_stages` validates the names and the parameter
+types of ``SimParams`` once, before anything is traced. Adding a stage: one new file that
+defines it, and one line here.
+"""
+
+from __future__ import annotations
+
+from jaxslide.control import linear_ds
+from jaxslide.control.planner import Planner
+from jaxslide.estimation.estimators import ESTIMATORS, check_estimator_weights, get_estimator
+from jaxslide.model import planar
+from jaxslide.model.backend import Backend
+
+BACKENDS: dict[str, Backend] = {
+    "planar": planar.BACKEND,
+}
+
+PLANNERS: dict[str, Planner] = {
+    "linear_ds": linear_ds.PLANNER,
+}
+
+
+def _lookup(kind: str, registry: dict, name: str):
+    if name not in registry:
+        raise ValueError(f"{kind} must be one of {sorted(registry)}, got {name!r}")
+    return registry[name]
+
+
+def get_backend(name: str) -> Backend:
+    return _lookup("backend", BACKENDS, name)
+
+
+def get_planner(name: str) -> Planner:
+    return _lookup("planner", PLANNERS, name)
+
+
+__all__ = ["BACKENDS", "PLANNERS", "ESTIMATORS", "get_backend", "get_planner", "get_estimator",
+           "check_names", "check_stages"]
+
+
+def check_names(backend: str, planner: str, estimator: str) -> None:
+    """Raise a clear error for a stage name that is not registered."""
+    get_backend(backend)
+    get_planner(planner)
+    get_estimator(estimator)
+
+
+def check_stages(config, params) -> None:
+    """Raise a clear error, before tracing, when ``params`` (SimParams) does not suit the
+    stages ``config`` (SimConfig) names: the plant, planner and estimator parameter types."""
+    for kind, stage, value, field in (
+            ("backend", get_backend(config.backend), params.plant, "plant"),
+            ("planner", get_planner(config.planner), params.planner, "planner")):
+        if not isinstance(value, stage.params_type):
+            raise ValueError(f"{kind} {getattr(config, kind)!r} needs SimParams.{field} to be "
+                             f"{stage.params_type.__name__}, got {type(value).__name__}")
+    check_estimator_weights(config.estimator, params.estimator)
