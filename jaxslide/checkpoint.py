@@ -10,6 +10,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxslide.validate import read_npz
+
 
 def save_checkpoint(path: Path, tree, meta: dict) -> None:
     """Write the leaves of ``tree`` (in tree order) and ``meta`` (JSON) to ``path``."""
@@ -23,11 +25,19 @@ def save_checkpoint(path: Path, tree, meta: dict) -> None:
 
 
 def load_checkpoint(path: Path, template):
-    """(tree shaped like ``template``, meta); errors if the leaf count does not match."""
+    """(tree shaped like ``template``, meta). A file that is not a checkpoint (not an .npz,
+    truncated, without the meta entry or the leaves) or whose leaf count does not match
+    raises ValueError naming the file."""
     path = Path(path)
-    with np.load(path, allow_pickle=False) as data:
+    data = read_npz(path, "a checkpoint (.npz)")
+    names = ["meta"] + [f"leaf_{i:04d}" for i in range(len(data) - 1)]
+    if sorted(data) != sorted(names):
+        raise ValueError(f"{path}: not a jaxslide checkpoint (entries {sorted(data)[:5]}...)")
+    try:
         meta = json.loads(str(data["meta"]))
-        leaves = [data[f"leaf_{i:04d}"] for i in range(len(data.files) - 1)]
+    except ValueError as e:
+        raise ValueError(f"{path}: the checkpoint's meta entry is not JSON: {e}") from None
+    leaves = [data[name] for name in names[1:]]
     treedef = jax.tree_util.tree_structure(template)
     if treedef.num_leaves != len(leaves):
         raise ValueError(f"{path}: checkpoint holds {len(leaves)} arrays, this run expects "

@@ -12,10 +12,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
+from importlib import metadata
 from pathlib import Path
 
 import numpy as np
+
+from jaxslide import interrupt
 
 from jaxslide.estimation.estimators import ESTIMATORS
 from jaxslide.control.sliding_ds import CONTROLLERS
@@ -23,7 +27,7 @@ from jaxslide.control.sliding_ds import CONTROLLERS
 
 def _experiment_paper_speeds(args) -> int:
     from jaxslide.experiments import paper_speeds as exp
-    from jaxslide.simulate import SimConfig
+    from jaxslide.simulate import SimConfig, SimParams
 
     config = SimConfig(horizon=args.horizon, substeps=args.substeps,
                        latency_steps=args.latency_steps, record=not args.no_plots)
@@ -38,13 +42,10 @@ def _experiment_paper_speeds(args) -> int:
     out = Path(args.out)
     print(f"\nwrote {exp.write_results(rows, out)}")
     if not args.no_plots:
-        first = next(iter(estimators))
-        shown = [exp.result_label(c, first) for c in ("sliding_ds", "freeze")
-                 if c in args.controllers]
-        shown += [exp.result_label("sliding_ds", e) for e in list(estimators)[1:]
-                  if "sliding_ds" in args.controllers]
-        shown = shown or [exp.result_label(args.controllers[0], first)]
-        for p in exp.plot_results(results, out, args.repetitions, controllers=tuple(shown)):
+        gains = SimParams().controller.sliding
+        for p in exp.plot_results(results, out, args.repetitions,
+                                  force_limit=float(gains.force_limit),
+                                  activation_force=float(gains.activation_force)):
             print(f"wrote {p}")
     return 0
 
@@ -85,6 +86,27 @@ def _summarise(metrics, scenarios) -> list[dict]:
     return rows
 
 
+#: The metrics in the ``simulate`` summary, with their units.
+SIMULATE_COLUMNS = (("peak_force", "N"), ("mean_force", "N"), ("transient_time", "s"),
+                    ("progress", "m"), ("frozen_time", "s"), ("time_above_quasi_static", "s"),
+                    ("secondary_collisions", "-"))
+
+
+def format_columns(rows: list[dict], columns) -> str:
+    """A text table of ``rows``: one column per entry of ``columns`` (a key, or (key, unit)),
+    each as wide as its full name; numbers with 3 decimals, units on a second header line."""
+    columns = [(c, "") if isinstance(c, str) else c for c in columns]
+    cells = [[f"{r[k]:.3f}" if isinstance(r[k], float) else str(r[k]) for k, _ in columns]
+             for r in rows]
+    widths = [max([len(k), len(f"[{u}]")] + [len(row[i]) for row in cells])
+              for i, (k, u) in enumerate(columns)]
+    lines = ["  ".join(k.rjust(w) for (k, _), w in zip(columns, widths)),
+             "  ".join((f"[{u}]" if u else "").rjust(w) for (_, u), w in zip(columns, widths))]
+    lines.append("-" * len(lines[0]))
+    lines += ["  ".join(c.rjust(w) for c, w in zip(row, widths)) for row in cells]
+    return "\n".join(lines)
+
+
 def _simulate(args) -> int:
     import jax
 
@@ -97,14 +119,9 @@ def _simulate(args) -> int:
     scenarios = generate_scenarios(run.scenarios)
     result = jax.device_get(simulate(run.params, scenarios, run.sim))
     rows = _summarise(result.metrics, scenarios)
-    keys = ("peak_force", "mean_force", "transient_time", "progress", "frozen_time",
-            "time_above_quasi_static", "secondary_collisions")
     print(f"{scenarios.size} scenarios, controller {run.params.controller.kind} "
-          f"({run.params.controller.mode}), horizon {run.sim.horizon} s")
-    print(f"{'behaviour':<12}{'pedestrian':<11}{'n':>5} " + " ".join(f"{k[:14]:>14}" for k in keys))
-    for r in rows:
-        print(f"{r['behaviour']:<12}{r['pedestrian']:<11}{r['count']:>5} "
-              + " ".join(f"{r[k]:>14.3f}" for k in keys))
+          f"({run.params.controller.mode}), horizon {run.sim.horizon} s; means per group")
+    print(format_columns(rows, ("behaviour", "pedestrian", "count") + SIMULATE_COLUMNS))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     per_scenario = {k: np.asarray(getattr(result.metrics, k)).astype(float).tolist()
@@ -292,6 +309,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="jaxslide",
         description="Differentiable batched simulation of sliding-DS contact control "
                     "(Paez-Granados et al., ICRA 2022).")
+    parser.add_argument("--version", action="version", version=f"%(prog)s {version()}")
     sub = parser.add_subparsers(dest="command", required=True)
 
     exp = sub.add_parser("experiment", help="run one of the paper's experiments")
@@ -339,7 +357,61 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+class OutputError(ValueError):
+    """An output path that cannot be written: reported before any work is done."""
+
+
+def prepare_output_dir(path: str) -> Path:
+    """Create the output folder ``path`` (and its parents) before any work, so that a bad
+    ``--out`` fails at once instead of after the computation."""
+    out = Path(path)
+    for folder in (out, *out.parents):
+        if folder.exists() and not folder.is_dir():
+            where = "is" if folder == out else f"lies under {folder}, which is"
+            raise OutputError(f"--out {path}: {where} a file, not a folder")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise OutputError(f"--out {path}: cannot create the folder ({e.strerror})") from None
+    if not os.access(out, os.W_OK):
+        raise OutputError(f"--out {path}: the folder is not writable")
+    return out
+
+
+def check_output_file(path: str, flag: str = "--out") -> Path:
+    """Check that the file ``path`` can be written (its folder is created), before any work."""
+    out = Path(path)
+    if out.is_dir():
+        raise OutputError(f"{flag} {path}: is a folder; give a file name")
+    if out.parent != Path("."):
+        prepare_output_dir(str(out.parent))
+    return out
+
+
+#: Commands whose ``--out`` is a file, not a folder.
+FILE_OUTPUTS = ("_estimator_predict", "_estimator_import_tflite")
+
+
+def _check_outputs(args) -> None:
+    if getattr(args, "out", None) is not None:
+        if args.func.__name__ in FILE_OUTPUTS:
+            check_output_file(args.out)
+        else:
+            prepare_output_dir(args.out)
+    if getattr(args, "json", None):
+        check_output_file(args.json, "--json")
+
+
+def version() -> str:
+    try:
+        return metadata.version("jaxslide")
+    except metadata.PackageNotFoundError:
+        return "unknown (not installed)"
+
+
 def main(argv=None) -> int:
+    """Run the command line ``argv`` (default: ``sys.argv[1:]``); returns the exit status.
+    (The ``jaxslide`` program is :mod:`jaxslide.__main__`, which also handles Ctrl-C.)"""
     parser = build_parser()
     args = parser.parse_args(argv)
     if getattr(args, "repetitions", 1) < 1:
@@ -347,6 +419,8 @@ def main(argv=None) -> int:
     from jaxslide.model.scenarios import ConfigError
 
     try:
+        _check_outputs(args)
+        interrupt.OUTPUT["out"] = getattr(args, "out", None)
         return args.func(args)
     except (ConfigError, ValueError, FileNotFoundError) as e:
         print(f"jaxslide: error: {e}", file=sys.stderr)

@@ -80,11 +80,22 @@ def check_weights(section, name, weights, n):
         raise ConfigError(f"{section}.{name}: weights must not all be zero")
 
 
+def load_failure(e: Exception) -> str:
+    """The reason NumPy gave for not loading a file, as ``": reason"``, or ``""`` where that
+    reason is its advice to unpickle the file (which it gives for anything that is not a
+    NumPy file: never the advice to follow with a file of unknown origin)."""
+    text = str(e)
+    return "" if "pickle" in text else f": {text}"
+
+
 def read_npz(path, what: str, error: type = ValueError) -> dict:
     """Every array of the ``.npz`` file ``path`` (no pickles). A file that cannot be read —
     not a zip, truncated, corrupted — raises ``error`` naming the file as ``not {what}``."""
     try:
-        with np.load(path, allow_pickle=False) as data:
+        data = np.load(path, allow_pickle=False)
+        if not isinstance(data, np.lib.npyio.NpzFile):
+            raise ValueError("a single .npy array, not an .npz archive")
+        with data:
             return {k: data[k] for k in data.files}
     except (ValueError, OSError, EOFError, zipfile.BadZipFile) as e:
-        raise error(f"{path}: not {what}: {e}") from None
+        raise error(f"{path}: not {what}{load_failure(e)}") from None

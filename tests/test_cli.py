@@ -54,3 +54,39 @@ def test_simulate_writes_metrics(tmp_path):
 def test_bad_repetitions_is_rejected():
     with pytest.raises(SystemExit):
         main(["experiment", "paper-speeds", "--out", "x", "--repetitions", "0"])
+
+
+def test_version():
+    out = subprocess.run([sys.executable, "-m", "jaxslide", "--version"], capture_output=True,
+                         text=True, check=True).stdout
+    assert out.startswith("jaxslide ") and out.split()[1][0].isdigit()
+
+
+@pytest.mark.parametrize("command", [["simulate"], ["sensitivity"],
+                                     ["experiment", "paper-speeds"], ["tune"]])
+def test_a_bad_out_is_refused_before_any_work(command, tmp_path, capsys, monkeypatch):
+    """--out that is a file or lies under one: one line, exit 2, and the command never runs."""
+    import jaxslide.cli as cli
+
+    def never(args):
+        raise AssertionError("the command ran")
+
+    for name in ("_simulate", "_tune", "_experiment_paper_speeds"):
+        monkeypatch.setattr(cli, name, never)
+    monkeypatch.setattr(cli, "_run_sensitivity", never, raising=False)
+    afile = tmp_path / "afile"
+    afile.write_text("")
+    for out, message in ((afile, "is a file, not a folder"),
+                         (afile / "sub", f"lies under {afile}, which is a file")):
+        try:
+            rc = main(command + ["--out", str(out)])
+        except AssertionError:
+            pytest.fail(f"{command} ran with --out {out}")
+        assert rc == 2
+        assert message in capsys.readouterr().err
+
+
+def test_a_file_output_that_is_a_folder_is_refused(tmp_path, capsys):
+    assert main(["estimator", "predict", "--weights", "w.npz", "--input", "log.csv",
+                 "--out", str(tmp_path)]) == 2
+    assert "is a folder; give a file name" in capsys.readouterr().err

@@ -190,6 +190,19 @@ def test_predict_rejects_bad_logs(tmp_path, capsys):
         predict.read_log(tmp_path / "shape.npy")
     with pytest.raises(predict.LogError, match="expected a .npy or .csv"):
         predict.read_log(tmp_path / "log.txt")
+    one_bad = tmp_path / "one.csv"  # a single sample with a bad value is not a header
+    one_bad.write_text("1,2,x,4,5,6\n")
+    with pytest.raises(predict.LogError, match="one.csv:1: not a number in '1,2,x,4,5,6'"):
+        predict.read_log(one_bad)
+    header_only = tmp_path / "header.csv"
+    header_only.write_text("fx,fy,fz,mx,my,mz\n")
+    with pytest.raises(predict.LogError, match="header.csv: the log is empty"):
+        predict.read_log(header_only)
+    not_npy = tmp_path / "text.npy"
+    not_npy.write_text("1,2,3,4,5,6\n")
+    with pytest.raises(predict.LogError, match="text.npy: not a NumPy array file") as e:
+        predict.read_log(not_npy)
+    assert "pickle" not in str(e.value)
     assert main(["estimator", "predict", "--weights", str(tmp_path / "none.npz"), "--input",
                  str(bad_rows), "--out", str(tmp_path / "o.csv")]) == 2
     assert "does not exist" in capsys.readouterr().err

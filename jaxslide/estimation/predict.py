@@ -18,6 +18,7 @@ import numpy as np
 
 from jaxslide.estimation import dataset as ds
 from jaxslide.estimation import lstm
+from jaxslide.validate import load_failure
 
 LOG_SUFFIXES = (".npy", ".csv")
 CHUNK = 8192
@@ -37,13 +38,13 @@ def read_log(path) -> np.ndarray:
     if path.suffix == ".npy":
         try:
             log = np.load(path, allow_pickle=False)
-        except ValueError as e:
-            raise LogError(f"{path}: not a NumPy array file: {e}") from None
+        except (ValueError, OSError, EOFError) as e:
+            raise LogError(f"{path}: not a NumPy array file{load_failure(e)}") from None
     else:
         lines = [ln.split("#")[0].strip() for ln in path.read_text().splitlines()]
         rows = [(i + 1, ln) for i, ln in enumerate(lines) if ln]
-        if rows and not _is_numeric_row(rows[0][1]):
-            rows = rows[1:]  # header
+        if rows and _is_header(rows[0][1]):
+            rows = rows[1:]
         values = []
         for number, ln in rows:
             cells = [c.strip() for c in ln.split(",")]
@@ -68,12 +69,16 @@ def read_log(path) -> np.ndarray:
     return log.astype(np.float32)
 
 
-def _is_numeric_row(line: str) -> bool:
-    try:
-        [float(c) for c in line.split(",")]
-        return True
-    except ValueError:
-        return False
+def _is_header(line: str) -> bool:
+    """A header line has no number in it (e.g. ``fx,fy,fz,mx,my,mz``); a line with some
+    numbers is a sample, and a bad value in it is reported as such."""
+    for cell in line.split(","):
+        try:
+            float(cell)
+            return False
+        except ValueError:
+            pass
+    return True
 
 
 def predict_log(weights: lstm.LSTMWeights, log) -> np.ndarray:

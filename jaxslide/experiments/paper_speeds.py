@@ -18,6 +18,7 @@ import jax
 import numpy as np
 
 from jaxslide.control.sliding_ds import CONTROLLERS
+from jaxslide.geometry import BumperGeometry
 from jaxslide.metrics import METRIC_NAMES
 from jaxslide.model.scenarios import (BEHAVIOURS, PEDESTRIAN_BODY, PEDESTRIAN_TYPES, Scenarios,
                                       build_scenarios)
@@ -144,13 +145,20 @@ def write_results(rows, out_dir: Path) -> Path:
     return path
 
 
-def plot_results(results, out_dir: Path, repetitions: int, controllers=("sliding_ds", "freeze"),
-                 force_limit: float = 45.0,
-                 radius: float = PEDESTRIAN_BODY["adult"]["radius"]) -> list[Path]:
-    """Write ``force_vs_time.png`` (contact force against time from onset, per speed: solid
-    on the sensed bumper arc, dotted on the rigid hull) and ``paths.png`` (robot and
-    pedestrian paths, per speed). Needs recorded trajectories. ``controllers``: the keys of
-    ``results`` to draw (:func:`result_label`)."""
+def plot_results(results, out_dir: Path, repetitions: int, controllers=None,
+                 force_limit: float = 45.0, activation_force: float = 15.0,
+                 radius: float = PEDESTRIAN_BODY["adult"]["radius"],
+                 geometry: BumperGeometry = BumperGeometry()) -> list[Path]:
+    """Write ``force_vs_time.png`` and ``paths.png``. Needs recorded trajectories.
+
+    force_vs_time: contact force against time from onset, one row per controller and one
+    column per speed (solid on the sensed bumper arc, dotted on the rigid hull), with F_n.
+    paths: per speed, each controller's axle path, and at the first contact of its first
+    repetition the bumper arc (the sensed semicircle of radius r_b at l ahead of the axle), the
+    contact point and the pedestrian's legs, so that the contact is where the picture shows
+    it (the axle runs r_b + l behind the bumper's front).
+    controllers: the keys of ``results`` to draw (:func:`result_label`; default: all).
+    """
     import matplotlib
     from matplotlib.patches import Circle
 
@@ -159,66 +167,100 @@ def plot_results(results, out_dir: Path, repetitions: int, controllers=("sliding
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    controllers = tuple(controllers or results)
     out_dir.mkdir(parents=True, exist_ok=True)
     colors = {"sliding_ds": "tab:blue", "freeze": "tab:red", "none": "tab:gray",
               "admittance": "tab:green", "sliding_ds/lstm": "tab:purple",
               "sliding_ds/raw": "tab:olive", "sliding_ds/svr": "tab:cyan"}
-    fig, axes = plt.subplots(1, len(PAPER_SPEEDS), figsize=(4 * len(PAPER_SPEEDS), 3.4),
-                             sharey=True)
-    for col, speed in enumerate(PAPER_SPEEDS):
-        ax = axes[col]
-        for name in controllers:
-            tr = results[name].trajectory
+    fig, axes = plt.subplots(len(controllers), len(PAPER_SPEEDS),
+                             figsize=(3.6 * len(PAPER_SPEEDS), 2.4 * len(controllers) + 0.6),
+                             sharex=True, sharey=True, squeeze=False)
+    for row, name in enumerate(controllers):
+        tr = results[name].trajectory
+        c = colors.get(name, "k")
+        for col, speed in enumerate(PAPER_SPEEDS):
+            ax = axes[row, col]
             for rep in range(repetitions):
                 i = col * repetitions + rep
                 force = np.asarray(tr.ped_force[i])
                 on_bumper = np.abs(np.asarray(tr.contact_angle[i])) < float(ARC_HALF_WIDTH)
                 t = np.asarray(tr.time[i]) - results[name].metrics.onset_time[i]
-                c = colors.get(name, "k")
                 ax.plot(t, np.where(on_bumper, force, 0.0).sum(-1), color=c, lw=0.8,
-                        alpha=0.8, label=name if rep == 0 else None)
+                        alpha=0.8, label="bumper" if rep == 0 else None)
                 hull = np.where(on_bumper, 0.0, force).sum(-1)
                 hull[hull <= 0.0] = np.nan  # draw only where the hull is touched
                 ax.plot(t, hull, color=c, lw=0.8, ls=":", alpha=0.8,
-                        label=f"{name} (hull)" if rep == 0 else None)
-        ax.axhline(force_limit, color="k", ls="--", lw=0.8, label="F_n")
-        ax.axhline(65.0, color="k", ls=":", lw=0.8, label="65 N")
-        ax.set_xlim(-0.2, 4.0)
-        ax.set_title(f"{speed} m/s")
-        ax.set_xlabel("time from contact onset [s]")
-        if col == 0:
-            ax.set_ylabel("bumper contact force [N]")
-            ax.legend(fontsize=7)
+                        label="hull" if rep == 0 else None)
+            ax.axhline(force_limit, color="k", ls="--", lw=0.8, label="F_n")
+            ax.set_xlim(-0.2, 4.0)
+            if row == 0:
+                ax.set_title(f"{speed} m/s")
+            if row == len(controllers) - 1:
+                ax.set_xlabel("time from contact onset [s]")
+            if col == 0:
+                ax.set_ylabel(f"{name}\ncontact force [N]")
+            if row == 0 and col == 0:
+                ax.legend(fontsize=7)
     fig.tight_layout()
     force_path = out_dir / "force_vs_time.png"
     fig.savefig(force_path, dpi=110)
     plt.close(fig)
 
-    fig, axes = plt.subplots(len(PAPER_SPEEDS), 1, figsize=(10, 1.9 * len(PAPER_SPEEDS)),
-                             sharex=True)
+    fig, axes = plt.subplots(len(PAPER_SPEEDS), 1, figsize=(10, 2.1 * len(PAPER_SPEEDS)),
+                             sharex=True, squeeze=False)
     for row, speed in enumerate(PAPER_SPEEDS):
-        ax = axes[row]
-        for name in controllers:
+        ax = axes[row, 0]
+        for k, name in enumerate(controllers):
             tr = results[name].trajectory
+            c = colors.get(name, "k")
             for rep in range(repetitions):
                 i = row * repetitions + rep
                 pose = np.asarray(tr.pose[i])
-                ax.plot(pose[:, 0], pose[:, 1], color=colors.get(name, "k"), lw=0.8,
-                        label=f"robot ({name})" if rep == 0 else None)
-                ped = np.asarray(tr.ped_position[i, :, 0])
-                ax.plot(ped[:, 0], ped[:, 1], color="tab:orange", lw=1.5,
-                        label="pedestrian" if rep == 0 and name == controllers[0] else None)
-                if rep == 0 and name == controllers[0]:
-                    ax.add_patch(Circle(ped[0], radius, fill=False, color="tab:orange", lw=0.8))
+                ax.plot(pose[:, 0], pose[:, 1], color=c, lw=0.8,
+                        label=f"axle ({name})" if rep == 0 else None)
+            i = row * repetitions
+            ped = np.asarray(tr.ped_position[i, :, 0])
+            # Each controller's bumper where its first repetition ends; the first one's also
+            # at its first contact, with the contact point and the legs there.
+            _draw_bumper(ax, np.asarray(tr.pose[i, -1]), geometry, c, lw=0.8, alpha=0.6)
+            if k == 0:
+                ax.plot(ped[:, 0], ped[:, 1], color="tab:orange", lw=1.5, label="pedestrian")
+                touched = np.flatnonzero(np.asarray(tr.ped_force[i, :, 0]) > activation_force)
+                if touched.size:
+                    j = touched[0]
+                    pose = np.asarray(tr.pose[i, j])
+                    centre = _draw_bumper(ax, pose, geometry, "k", lw=1.2, alpha=1.0)
+                    gamma = float(tr.contact_angle[i, j, 0]) + pose[2]
+                    ax.plot(*(centre + geometry.radius * np.array([np.cos(gamma),
+                                                                   np.sin(gamma)])),
+                            "ko", ms=3, label="contact point, bumper at first contact")
+                    ax.add_patch(Circle(np.asarray(tr.ped_position[i, j, 0]), radius,
+                                        fill=False, color="tab:orange", lw=0.8, ls="--"))
+        ax.add_patch(Circle(ped[0], radius, fill=False, color="tab:orange", lw=0.8))
         ax.plot([PAPER_ATTRACTOR_DISTANCE], [0.0], "g*", ms=10, label="attractor")
         ax.set_aspect("equal")
-        ax.set_ylim(-0.6, 0.7)
+        ax.set_ylim(-0.7, 0.8)
         ax.set_ylabel(f"{speed} m/s\ny [m]")
         if row == 0:
             ax.legend(fontsize=7, ncol=4, loc="upper left")
-    axes[-1].set_xlabel("x [m]")
+    axes[-1, 0].set_xlabel("x [m]  (black: bumper, contact point and legs (dashed) at first "
+                           "contact; coloured arcs: each controller's bumper at the end)")
     fig.tight_layout()
     path_path = out_dir / "paths.png"
     fig.savefig(path_path, dpi=110)
     plt.close(fig)
     return [force_path, path_path]
+
+
+def _draw_bumper(ax, pose, geometry: BumperGeometry, color, lw: float, alpha: float):
+    """The sensed bumper (semicircle of radius r_b about the point l ahead of the axle, and
+    its flat back) at robot pose (x, y, θ); returns the bumper centre (2,) in W."""
+    from matplotlib.patches import Arc
+
+    x, y, theta = pose
+    centre = np.array([x, y]) + geometry.offset * np.array([np.cos(theta), np.sin(theta)])
+    ax.add_patch(Arc(centre, 2 * geometry.radius, 2 * geometry.radius, angle=np.degrees(theta),
+                     theta1=-90.0, theta2=90.0, color=color, lw=lw, alpha=alpha))
+    side = geometry.radius * np.array([-np.sin(theta), np.cos(theta)])
+    ax.plot(*np.stack([centre + side, centre - side], 1), color=color, lw=0.6 * lw, alpha=alpha)
+    return centre
