@@ -10,7 +10,7 @@ run the controller, push the command through the latency queue, and integrate th
 The physics backend, the planner and the estimator are stages chosen by name in
 :class:`SimConfig` (:mod:`jaxslide.stages`); this module does not know which one runs.
 
-Performance notes (measured on a 2-core CPU; see ``benchmarks/bench_sim.py``): on the CPU
+Performance notes (``benchmarks/bench_sim.py`` measures them; numbers in the README): on the CPU
 backend the batch is simulated in sequential sub-batches small enough that XLA keeps every
 reduction in its own loop fusions (see :data:`CPU_MAX_REDUCE_ELEMENTS`); the sensor noise of
 the whole horizon is drawn with ``jax.random`` before the loop; and without ``config.remat``
@@ -124,8 +124,8 @@ class SimResult:
 
 
 #: Physics sub-steps are unrolled when there are at most this many and ``config.remat`` is
-#: off (XLA then fuses across sub-steps: ~7 % faster forward on CPU). With remat (the gradient
-#: configuration) the rolled loop is kept: its backward pass compiles to faster code.
+#: off (XLA then fuses across sub-steps: a faster forward pass on the CPU). With remat (the
+#: gradient configuration) the rolled loop is kept: its backward pass compiles to faster code.
 MAX_UNROLLED_SUBSTEPS = 8
 
 
@@ -220,11 +220,10 @@ def rollout(params: SimParams, scenario: Scenarios, config: SimConfig) -> SimRes
 
 #: On the CPU backend the batch is simulated in sequential sub-batches (``lax.map``) such that
 #: no reduction of the forward pass has an input of this many elements or more: XLA:CPU
-#: hands larger reductions to YNNPACK, which is ~3x slower than XLA's own loop fusions for
-#: the size-2 and size-3 reductions of the per-scenario physics (|d|, v·n over the (P, 2)
-#: pedestrian arrays, the (P, 3) wrench sums). Measured with jaxlib 0.10: at batch 4096 the
-#: forward ran at 0.5e6 scenario-steps/s as one batch and at 1.5–2e6 in three sub-batches.
-#: Other backends simulate the whole batch at once.
+#: hands larger reductions to YNNPACK, which is several times slower than XLA's own loop
+#: fusions for the size-2 and size-3 reductions of the per-scenario physics (|d|, v·n over the
+#: (P, 2) pedestrian arrays, the (P, 3) wrench sums; README, "Benchmarks"). Other backends
+#: simulate the whole batch at once.
 CPU_MAX_REDUCE_ELEMENTS = 4096
 
 

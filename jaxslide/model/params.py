@@ -43,11 +43,11 @@ class WheelServo:
 
     speed_bandwidth: () k_v [1/s];  turn_bandwidth: () k_ω [1/s]
     max_drive_force: () F_max [N] (120: both hub motors' current limit, ≈ 2.7 m/s² for
-        45 kg, above the 2 m/s² command limit; was 180, too strong for Qolo's drives)
+        45 kg, above the 2 m/s² command limit)
     max_drive_torque: () τ_max [N·m]
     speed_integral_gain, turn_integral_gain: () k_i, k_iω [1/s²] (40: PI zero at
         k_i/k_v ≈ 2.7 rad/s, well below the 15 rad/s bandwidth, as in a wheel-drive velocity
-        loop; new, was a pure P servo that left a ~0.06 m/s error while pushing)
+        loop; the integral removes the steady error a P servo keeps while pushing)
     windup_gain: () c_aw [-] (1: the integral alone saturates at the force limit)
     """
 

@@ -4,29 +4,23 @@ Each tuned gain g ∈ [lo, hi] is written g = lo + (hi − lo) u(z), u(z) = (1 +
 z ∈ ℝ unconstrained: the optimiser (optax or CMA-ES) moves z, every z gives a valid gain, and
 dg/dz = (hi − lo) cos(z) / 2 is smooth. Unlike the logistic u = σ(z), the bounds are reached
 at finite z (±π/2) and are stationary points there, so a gain whose optimum sits on its bound
-gets there in a few steps. On ``configs/tune.toml`` the optimum found has M and F_n at their
-lower bounds and ξ_max near its upper one; with σ(z), Adam (which moves z by about its
-learning rate per step) took 48 steps of 0.15 to bring M from 6.7 to 0.38 kg on the 16,384
-per step GPU run. u folds back inside the range past ±π/2, so the tuner keeps Adam's z
+(on ``configs/tune.toml``, M and F_n at their lower bounds; README) gets there in a few steps
+of Adam, which moves z by about its learning rate per step, instead of the tens of steps
+σ(z) needs near saturation. u folds back inside the range past ±π/2, so the tuner keeps Adam's z
 within [from_unit(0), from_unit(1)] (BOUND_MARGIN inside the bounds, where cos z ≠ 0 and a
 gain can leave its bound again). Gains not tuned keep their base values. If F_a is tuned,
 F_r is kept at min(F_r, F_a) so the hysteresis stays well-formed.
 
 The virtual mass (:data:`LOG_SCALED`) is scaled logarithmically instead, g = lo (hi / lo)^u(z):
 its range spans two decades, it acts through 1/M (the law's step is T_s / M times the force
-error), and the objective's slope is about uniform in log M: 0.14 per unit of ln M over
-0.2–0.3 kg and over 0.45–1.2 kg (exact objective of ``configs/tune.toml`` on 1,024
-scenarios with λ_n = 0.01 kg/s, F_n = 20 N and ξ_max = 1 m/s: 8.056, 8.115, 8.160, 8.297 at
-0.2, 0.3, 0.45, 1.2 kg; ``benchmarks/results/objective_scan_m_cpu.json``). On a linear
-scale 0.2–0.3 kg is 0.005 of the range, less than one Adam step in z near the bound, and in
-``make demo`` the iterate's M wandered between 0.22 and 0.88 kg with the minibatch noise.
-The paper's M = 2 kg sits at u = 1/2 of the log scale.
+error), and the objective's slope is about uniform in log M (the scan in the README's tuning
+section). On a linear scale the light end of the range, where the optimum lies, is less than
+one Adam step in z wide. The paper's M = 2 kg sits at u = 1/2 of the log scale.
 
 One coupling on top of SPEC §4's ranges: the force limit stays :data:`FORCE_MARGIN` above
 the activation force, F_n ∈ [max(10, F_a + 5 N), 65]. Below F_a the law would switch itself
-off at the force it regulates to and chatter at its activation threshold (an unconstrained
-run on ``configs/tune.toml`` went to F_n = 13 N < F_a = 15 N); the paper's F_n = 45 N sits
-well above F_a = 15 N.
+off at the force it regulates to and chatter at its activation threshold (where an
+unconstrained tuning run goes); the paper's F_n = 45 N sits well above F_a = 15 N.
 """
 
 from __future__ import annotations
