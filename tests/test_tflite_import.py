@@ -109,7 +109,7 @@ def parity_error(ours, reference):
 
 def test_import_shapes_and_scales(weights):
     arrays = lstm.to_arrays(weights)
-    assert set(arrays) == set(lstm._expected_shapes())
+    assert set(arrays) == set(lstm.weight_shapes())
     np.testing.assert_array_equal(arrays["input_scale"], 1.0)
     np.testing.assert_array_equal(arrays["output_scale"], 1.0)
     assert all(v.dtype == np.float32 for v in arrays.values())

@@ -157,7 +157,8 @@ def lstm_step(weights: LSTMWeights, window, raw):
 # Weights file
 
 
-def _expected_shapes() -> dict[str, tuple]:
+def weight_shapes() -> dict[str, tuple]:
+    """The weights file's arrays and their shapes: Keras layout name → shape."""
     shapes = {"input_scale": (CHANNELS,), "output_scale": (3,),
               "lstm/kernel": (CHANNELS, 4 * UNITS), "lstm/recurrent_kernel": (UNITS, 4 * UNITS),
               "lstm/bias": (4 * UNITS,)}
@@ -192,7 +193,7 @@ def to_arrays(weights: LSTMWeights) -> dict[str, np.ndarray]:
 def from_arrays(arrays: dict, where: str = "weights") -> LSTMWeights:
     """Validated inverse of :func:`to_arrays`; errors name the key, its shape and the
     expected one."""
-    expected = _expected_shapes()
+    expected = weight_shapes()
     missing = sorted(set(expected) - set(arrays))
     if missing:
         raise ValueError(f"{where}: missing array(s) {missing}")
