@@ -67,9 +67,9 @@ def test_reparametrisation_stays_in_range_and_round_trips():
     jac = jax.jacfwd(lambda z: jnp.stack([getattr(gain_map.from_unconstrained(
         z, base, names), n) for n in names]))(jnp.asarray(z))
     assert np.all(np.isfinite(np.asarray(jac))) and np.all(np.diag(np.asarray(jac)) > 0)
-    with pytest.raises(ValueError, match="distinct names"):
+    with pytest.raises(ValueError, match=r"lists \['virtual_mass'\] more than once"):
         gain_map.check_tuned(["virtual_mass", "virtual_mass"])
-    with pytest.raises(ValueError, match="distinct names"):
+    with pytest.raises(ValueError, match=r"\['release_force'\] cannot be tuned; tunable gains"):
         gain_map.check_tuned(["release_force"])
 
 
@@ -286,7 +286,8 @@ def test_cmaes_baseline_runs_on_the_same_objective(tmp_path):
 def test_tune_config_errors():
     cases = [
         ({"tune": {"method": "sgd"}}, "tune.method"),
-        ({"tune": {"gains": ["virtual_mass", "nope"]}}, "distinct names"),
+        ({"tune": {"gains": ["virtual_mass", "nope"]}},
+         r"tune.gains = .*\['nope'\] cannot be tuned"),
         ({"tune": {"steps": 0}}, "tune.steps = 0"),
         ({"tune": {"stepz": 3}}, "unknown field"),
         ({"objective": {"risk": "worst"}}, "objective.risk"),

@@ -50,10 +50,19 @@ LOG_SCALED = ("virtual_mass",)
 
 
 def check_tuned(names) -> tuple[str, ...]:
+    """``names`` as a tuple: at least one, each in :data:`TUNABLE`, none twice. Messages
+    start with ``gains`` (the [tune] field)."""
     names = tuple(names)
+    if not names:
+        raise ValueError(f"gains: give at least one of {list(TUNABLE)}")
     bad = [n for n in names if n not in TUNABLE]
-    if bad or not names or len(set(names)) != len(names):
-        raise ValueError(f"tuned gains {list(names)}: give distinct names from {list(TUNABLE)}")
+    if bad:
+        raise ValueError(f"gains = {list(names)}: {bad} cannot be tuned; tunable gains: "
+                         f"{list(TUNABLE)}")
+    twice = sorted({n for n in names if names.count(n) > 1})
+    if twice:
+        raise ValueError(f"gains = {list(names)} lists {twice} more than once; give each "
+                         f"gain once")
     return names
 
 
