@@ -45,7 +45,8 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import numpy as np  # noqa: E402
 from bench_sim import device_info, versions, write_json  # noqa: E402
-from jaxslide.tune.tuner import load_tune_config, tune  # noqa: E402
+from jaxslide.config import load_tune_config, with_overrides  # noqa: E402
+from jaxslide.tune.tuner import tune  # noqa: E402
 
 #: On the test set, Adam "reaches" CMA-ES within resolution when its mean cost exceeds
 #: CMA-ES's by at most this many paired standard errors.
@@ -53,12 +54,10 @@ RESOLUTION = 2.0
 
 
 def _run(config, method, steps, seed, eval_every, population, out):
-    settings = dataclasses.replace(config.settings, method=method, steps=steps, seed=seed,
-                                   eval_every=eval_every, checkpoint_every=steps,
-                                   population=population)
+    config = with_overrides(config, method=method, steps=steps, seed=seed,
+                            eval_every=eval_every, checkpoint_every=steps, population=population)
     t0 = time.perf_counter()
-    report = tune(dataclasses.replace(config, settings=settings), out, progress=False,
-                  log=lambda *_: None)
+    report = tune(config, out, progress=False, log=lambda *_: None)
     seconds = time.perf_counter() - t0
     curves = json.loads((Path(out) / "curves.json").read_text())
     best, running = [], float("inf")
@@ -174,10 +173,7 @@ def main(argv=None):
         run = dataclasses.replace(
             run, scenarios=dataclasses.replace(run.scenarios, count=args.count or run.scenarios.count),
             sim=dataclasses.replace(run.sim, horizon=args.horizon or run.sim.horizon))
-    settings = config.settings
-    if args.eval_count:
-        settings = dataclasses.replace(settings, eval_count=args.eval_count)
-    config = dataclasses.replace(config, run=run, settings=settings)
+    config = with_overrides(dataclasses.replace(config, run=run), eval_count=args.eval_count)
 
     import jax
 

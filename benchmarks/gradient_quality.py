@@ -34,9 +34,10 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 from bench_sim import device_info, versions, write_json  # noqa: E402
+from jaxslide.config import load_tune_config  # noqa: E402
 from jaxslide.tune import gains as gain_map  # noqa: E402
 from jaxslide.tune.tuner import (HELD_OUT_STREAM, _eval_params, _train_params,  # noqa: E402
-                                 eval_sim, load_tune_config, make_objective, scenario_stream)
+                                 eval_sim, make_objective, scenario_stream)
 
 #: The points of the README's table: the paper's gains, on the way, near the optimum.
 DEFAULT_POINTS = ("2,0.5,45,0.5", "0.6,0.5,22,0.9", "0.3,0.5,21,0.97")

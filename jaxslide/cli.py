@@ -191,17 +191,10 @@ def _estimator_import_tflite(args) -> int:
 
 
 def _tune(args) -> int:
-    from jaxslide.tune.tuner import load_tune_config, tune
+    from jaxslide.config import load_tune_config, with_overrides
+    from jaxslide.tune.tuner import tune
 
-    config = load_tune_config(args.config)
-    if args.method:
-        import dataclasses
-        config = dataclasses.replace(
-            config, settings=dataclasses.replace(config.settings, method=args.method))
-    if args.steps:
-        import dataclasses
-        config = dataclasses.replace(
-            config, settings=dataclasses.replace(config.settings, steps=args.steps))
+    config = with_overrides(load_tune_config(args.config), method=args.method, steps=args.steps)
     s = config.settings
     print(f"tuning {', '.join(s.gains)} with {s.method}: {s.steps} steps of "
           f"{config.run.scenarios.count} scenarios, {config.run.sim.horizon} s horizon, "

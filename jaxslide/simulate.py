@@ -40,6 +40,8 @@ from jaxslide.model import planar
 from jaxslide.model.params import PlantParams
 from jaxslide.model.scenarios import Scenarios
 from jaxslide.pytree import pytree_dataclass
+from jaxslide.ranges import SIMULATION
+from jaxslide.validate import check_fields
 
 BACKENDS = ("planar",)
 
@@ -78,12 +80,7 @@ class SimConfig:
     metrics: MetricConfig = MetricConfig()
 
     def __post_init__(self):
-        if not 0.0 < self.horizon <= 600.0:
-            raise ValueError(f"horizon = {self.horizon} s is outside the allowed range (0, 600]")
-        if not 1 <= self.substeps <= 64:
-            raise ValueError(f"substeps = {self.substeps} is outside the allowed range [1, 64]")
-        if not 0 <= self.latency_steps <= 100:
-            raise ValueError(f"latency_steps = {self.latency_steps} is outside [0, 100]")
+        check_fields("simulation", self, SIMULATION)
         if self.backend not in BACKENDS:
             raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
         get_estimator(self.estimator)

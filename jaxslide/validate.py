@@ -1,5 +1,6 @@
 """Field checks for the config boundary: each failure names the field, the value and the
-allowed range or choices (STYLE.md rule 4)."""
+allowed range or choices (STYLE.md rule 4). The ranges themselves are in
+:mod:`jaxslide.ranges`."""
 
 from __future__ import annotations
 
@@ -44,6 +45,19 @@ def check_numbers(section, table, ranges):
     return out
 
 
+def check_fields(section, obj, ranges, names=None):
+    """The scalar attributes ``names`` (default: all of ``ranges``) of ``obj`` each within
+    its :class:`~jaxslide.ranges.Range`."""
+    for name in ranges if names is None else names:
+        check_number(section, name, getattr(obj, name), *ranges[name])
+
+
+def check_entries(section, name, values, lo, hi, integer=False):
+    """Every entry of the sequence ``values`` in [lo, hi]; errors name ``name[i]``."""
+    for i, v in enumerate(values):
+        check_number(section, f"{name}[{i}]", v, lo, hi, integer=integer)
+
+
 def check_choice(section, name, value, allowed):
     """One of `allowed`; returns it."""
     if value not in allowed:
@@ -59,23 +73,21 @@ def check_choices(section, name, values, allowed):
         check_choice(section, name, v, allowed)
 
 
-def check_range(section, name, value, lo, hi):
+def check_range(section, name, value, lo, hi, integer=False):
     """A pair [low, high] with lo ≤ low ≤ high ≤ hi."""
     if not isinstance(value, (tuple, list)) or len(value) != 2:
         raise ConfigError(f"{section}.{name}: expected [low, high] within [{lo}, {hi}], "
                           f"got {value!r}")
-    check_number(section, f"{name}[0]", value[0], lo, hi)
-    check_number(section, f"{name}[1]", value[1], lo, hi)
+    check_entries(section, name, value, lo, hi, integer)
     if value[0] > value[1]:
         raise ConfigError(f"{section}.{name} = {list(value)}: low must not exceed high")
 
 
-def check_weights(section, name, weights, n):
-    """n non-negative weights, not all zero."""
+def check_weights(section, name, weights, n, lo, hi, integer=False):
+    """n weights in [lo, hi] (lo ≥ 0), not all zero."""
     if len(weights) != n:
         raise ConfigError(f"{section}.{name}: expected {n} weights, got {len(weights)}")
-    for i, w in enumerate(weights):
-        check_number(section, f"{name}[{i}]", w, 0.0, 1e6)
+    check_entries(section, name, weights, lo, hi, integer)
     if sum(weights) <= 0:
         raise ConfigError(f"{section}.{name}: weights must not all be zero")
 

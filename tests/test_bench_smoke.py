@@ -142,12 +142,13 @@ def test_gradient_quality_clip_is_the_tuners_clipped_gradient():
 
     from jaxslide.control.sliding_ds import SlidingDSGains
     from jaxslide.tune import gains as gain_map
+    from jaxslide.config import tune_config_from_dict
     from jaxslide.tune import tuner
 
     sys.path.insert(0, str(ROOT / "benchmarks"))
     from gradient_quality import clip_mean
 
-    config = tuner.tune_config_from_dict({"simulation": {"horizon": 2.0},
+    config = tune_config_from_dict({"simulation": {"horizon": 2.0},
                                           "scenarios": {"count": 8, "seed": 2},
                                           "tune": {"scenario_clip": 0.5}})
     scenarios = tuner.minibatch(config, 0)

@@ -11,7 +11,7 @@ import scipy.io
 from jaxslide.cli import main
 from jaxslide.estimation import dataset as ds
 from jaxslide.estimation import evaluate, lstm, predict, train
-from jaxslide.validate import ConfigError
+from jaxslide.config import ConfigError, SVRConfig, load_train_config, train_config_from_dict
 
 ROOT = Path(__file__).resolve().parents[1]
 SMALL = ROOT / "configs" / "calibration_small.toml"
@@ -20,7 +20,7 @@ STAT_TOLERANCE = 1e-4
 
 
 def _config(epochs=3, svr_samples=300, **training):
-    return train.train_config_from_dict(
+    return train_config_from_dict(
         {"data": {"calibration": str(SMALL)},
          "training": {"epochs": epochs, "batch_size": 128, "steps_per_call": 40, **training},
          "svr": {"max_samples": svr_samples}})
@@ -43,7 +43,7 @@ def test_training_writes_its_outputs_and_learns(trained):
     assert history[-1]["train_loss"] < 0.5 * history[0]["train_loss"]
     assert "trained by jaxslide" in lstm.weights_source(out / "lstm.npz")
     assert set(summary["svr_kernel_scales"]) == {"fx", "fy", "mz"}
-    assert set(summary["svr_kernel_scales"].values()) <= set(train.SVRConfig().kernel_scales)
+    assert set(summary["svr_kernel_scales"].values()) <= set(SVRConfig().kernel_scales)
     # Even a short training beats the raw sensor on the held-out test sets (the bypass and
     # the lag are learnable).
     splits = ds.load_splits(out / "data")
@@ -100,9 +100,9 @@ def test_training_config_errors(tmp_path):
     ]
     for table, message in cases:
         with pytest.raises(ConfigError, match=message):
-            train.train_config_from_dict(table)
-    with pytest.raises(ConfigError, match="does not exist"):
-        train.load_train_config(tmp_path / "absent.toml")
+            train_config_from_dict(table)
+    with pytest.raises(ConfigError, match="not found"):
+        load_train_config(tmp_path / "absent.toml")
 
 
 def _write_mat(path, rng, tests=4, length=300):
@@ -127,7 +127,7 @@ def test_training_on_matlab_files(tmp_path, rng):
     (tmp_path / "est.toml").write_text(
         '[data]\nmatlab = ["lab.mat"]\n[training]\nepochs = 1\nbatch_size = 64\n'
         '[svr]\nmax_samples = 0\n')
-    config = train.load_train_config(tmp_path / "est.toml")
+    config = load_train_config(tmp_path / "est.toml")
     summary = train.train(config, tmp_path / "out", progress=False)
     assert summary["samples"] == {"train": 900, "validation": 300}  # 3 : 1 tests of 300
     assert (tmp_path / "out" / "lstm.npz").is_file()

@@ -134,8 +134,9 @@ def _worker() -> dict:
 
     # The tuner's gradient: forward-mode per-scenario Jacobian, quantile clip over the batch.
     from jaxslide.tune import gains as gain_map
+    from jaxslide.config import tune_config_from_dict
     from jaxslide.tune import tuner
-    config = tuner.tune_config_from_dict({"simulation": {"horizon": HORIZON}})
+    config = tune_config_from_dict({"simulation": {"horizon": HORIZON}})
     clipped = jax.jit(tuner.clipped_gradient(config, tuner._train_params(config),
                                              tuner.eval_sim(config)))
     z = jnp.asarray(gain_map.to_unconstrained(params.controller.sliding, config.settings.gains))

@@ -10,7 +10,7 @@ import pytest
 
 from conftest import head_on_scenarios
 from jaxslide.cli import main
-from jaxslide.config import ConfigError
+from jaxslide.config import ConfigError, TuneSettings, tune_config_from_dict
 from jaxslide.control.sliding_ds import GAIN_RANGES, SlidingDSGains
 from jaxslide.metrics import METRIC_NAMES, Metrics
 from jaxslide.tune import gains as gain_map
@@ -112,7 +112,7 @@ def test_objective_gradient_matches_central_differences():
     """d objective / d z through the whole loop (smooth mode, float64), every tuned gain
     informative (non-zero) at the paper's gains, on head-on collisions."""
     with jax.enable_x64(True):
-        config = tuner.tune_config_from_dict({"simulation": {"horizon": 2.0}})
+        config = tune_config_from_dict({"simulation": {"horizon": 2.0}})
         scenarios = jax.tree_util.tree_map(
             lambda x: jnp.asarray(x, jnp.float64) if jnp.issubdtype(x.dtype, jnp.floating) else x,
             head_on_scenarios([0.75, 1.0], approach_time=0.3))
@@ -147,7 +147,7 @@ def test_clipped_gradient_against_reverse_mode_and_a_numpy_twin(risk):
                                                                "cvar_fraction": 0.5}}
         scenarios = _float64(head_on_scenarios([0.5, 0.75, 1.0, 1.25], approach_time=0.3))
         z = jnp.asarray(gain_map.to_unconstrained(SlidingDSGains(), gain_map.DEFAULT_TUNED))
-        unclipped = tuner.tune_config_from_dict({**table, "tune": {"scenario_clip": 1.0}})
+        unclipped = tune_config_from_dict({**table, "tune": {"scenario_clip": 1.0}})
         params = jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float64),
                                         tuner._train_params(unclipped))
         sim = tuner.eval_sim(unclipped)
@@ -158,7 +158,7 @@ def test_clipped_gradient_against_reverse_mode_and_a_numpy_twin(risk):
         np.testing.assert_allclose(np.asarray(g), np.asarray(ref), rtol=FD_RTOL, atol=1e-9)
 
         quantile = 0.5
-        clipped = tuner.tune_config_from_dict({**table, "tune": {"scenario_clip": quantile}})
+        clipped = tune_config_from_dict({**table, "tune": {"scenario_clip": quantile}})
         _, g = jax.jit(tuner.clipped_gradient(clipped, params, sim))(z, scenarios)
         costs = jax.jit(lambda z: f(z, scenarios)[1][0])
         jac = np.stack([(np.asarray(costs(z + e)) - np.asarray(costs(z - e))) / (2 * FD_STEP)
@@ -179,7 +179,7 @@ def test_clipped_gradient_against_reverse_mode_and_a_numpy_twin(risk):
 def test_force_tracking_is_continuous_where_zero_force_enters_the_band():
     """At F_n = band (20 N) the settle-based sliding statistics jump (zero force enters the
     band, so separations count as settled); the soft RMS that the objective uses does not."""
-    config = tuner.tune_config_from_dict({"simulation": {"horizon": 4.0},
+    config = tune_config_from_dict({"simulation": {"horizon": 4.0},
                                           "scenarios": {"count": 48, "seed": 3}})
     scenarios = tuner.held_out(config)
     params = tuner._eval_params(config)
@@ -202,16 +202,16 @@ def test_stalled_by_hand():
     def curves(*held):
         return [{"held_out_objective": h} for h in held] + [{"held_out_objective": None}]
 
-    s = tuner.TuneSettings(patience=2, tolerance=0.01)
+    s = TuneSettings(patience=2, tolerance=0.01)
     assert not tuner.stalled(curves(10.0, 9.0), s)  # too few evaluations
     assert not tuner.stalled(curves(10.0, 9.0, 8.0), s)
     assert tuner.stalled(curves(10.0, 9.95, 9.92), s)  # < 1 % in the last two
     assert not tuner.stalled(curves(10.0, 9.95, 9.89), s)
-    assert not tuner.stalled(curves(10.0, 9.95, 9.92), tuner.TuneSettings(patience=0))
+    assert not tuner.stalled(curves(10.0, 9.95, 9.92), TuneSettings(patience=0))
 
 
 def test_tune_stops_once_converged(tmp_path):
-    config = tuner.tune_config_from_dict(
+    config = tune_config_from_dict(
         {**TINY, "tune": {**TINY["tune"], "steps": 5, "patience": 1, "tolerance": 1.0}})
     report = tuner.tune(config, tmp_path, progress=False, log=lambda *_: None)
     assert report["converged"] and report["steps"] == 1 and report["rollouts"] == 6
@@ -220,7 +220,7 @@ def test_tune_stops_once_converged(tmp_path):
 
 
 def test_screen_start_picks_the_best_candidate():
-    config = tuner.tune_config_from_dict({**TINY, "tune": {**TINY["tune"], "screen": 3}})
+    config = tune_config_from_dict({**TINY, "tune": {**TINY["tune"], "screen": 3}})
     z0 = jnp.asarray(gain_map.to_unconstrained(SlidingDSGains(), config.settings.gains))
     f = tuner.make_objective(config, tuner._train_params(config), tuner.training_sim(config))
     population_value = jax.jit(jax.vmap(lambda z, sc: f(z, sc)[0], (0, None)))
@@ -236,7 +236,7 @@ def test_screen_start_picks_the_best_candidate():
 
 
 def test_tune_runs_writes_outputs_and_resumes(tmp_path, monkeypatch):
-    config = tuner.tune_config_from_dict({**TINY, "tune": {**TINY["tune"], "screen": 2}})
+    config = tune_config_from_dict({**TINY, "tune": {**TINY["tune"], "screen": 2}})
     straight = tmp_path / "straight"
     report = tuner.tune(config, straight, progress=False, log=lambda *_: None)
     for name in ("gains.json", "report.json", "curves.json", "curves.png", "config.json",
@@ -273,7 +273,7 @@ def test_tune_runs_writes_outputs_and_resumes(tmp_path, monkeypatch):
 
 
 def test_cmaes_baseline_runs_on_the_same_objective(tmp_path):
-    config = tuner.tune_config_from_dict(
+    config = tune_config_from_dict(
         {**TINY, "tune": {**TINY["tune"], "method": "cmaes", "population": 4, "steps": 2}})
     report = tuner.tune(config, tmp_path, progress=False, log=lambda *_: None)
     assert report["rollouts"] == 2 * 4 * 6
@@ -300,7 +300,7 @@ def test_tune_config_errors():
     ]
     for table, message in cases:
         with pytest.raises(ConfigError, match=message):
-            tuner.tune_config_from_dict(table)
+            tune_config_from_dict(table)
 
 
 def test_cli_tune(tmp_path, capsys):

@@ -32,6 +32,7 @@ from jaxslide.geometry import (
     jacobian_inverse,
 )
 from jaxslide.pytree import pytree_dataclass, static_field
+from jaxslide.ranges import GAIN_RANGES  # noqa: F401  (the gains' SPEC §4 ranges, named here too)
 
 CONTROLLERS = ("sliding_ds", "freeze", "none", "admittance")
 SPEED_BOUNDS = ("output", "input")
@@ -49,13 +50,17 @@ TURN_RATE_WIDTH = 0.01  # [rad/s]
 class SlidingDSGains:
     """Tunable gains of the sliding DS (SPEC §4 table; defaults are the paper's).
 
-    virtual_mass: () M, virtual mass [kg]                              range 0.2–20
-    tangential_damping: () λ_t, damping along the surface [kg/s]       range 0–10
-    normal_damping: () λ_n, damping along the normal [kg/s]            range 0–10
-    force_limit: () F_n, contact force set-point / limit [N]           range 10–65
-    activation_force: () F_a, the law acts while F_c > F_a [N]         range 5–40
-    max_contact_speed: () ξ_max, speed bound during contact [m/s]      range 0.1–1.0
+    virtual_mass: () M, virtual mass [kg]
+    tangential_damping: () λ_t, damping along the surface [kg/s]
+    normal_damping: () λ_n, damping along the normal [kg/s]
+    force_limit: () F_n ≥ F_a, contact force set-point / limit [N]
+    activation_force: () F_a, the law acts while F_c > F_a [N]
+    max_contact_speed: () ξ_max, speed bound during contact [m/s]
     release_force: () F_r ≤ F_a, with hysteresis the law stays on until F_c < F_r [N]
+
+    Each gain's range is :data:`jaxslide.ranges.GAIN_RANGES` (SPEC §4); the leaves may be
+    traced, so the ranges are checked where gains come from a config file
+    (:func:`jaxslide.config.check_gains`), not here.
     """
 
     virtual_mass: float = 2.0
@@ -65,18 +70,6 @@ class SlidingDSGains:
     activation_force: float = 15.0
     max_contact_speed: float = 0.5
     release_force: float = 10.0
-
-
-#: Tunable range of each gain (SPEC §4), used by config validation and the tuner.
-GAIN_RANGES = {
-    "virtual_mass": (0.2, 20.0),
-    "tangential_damping": (0.0, 10.0),
-    "normal_damping": (0.0, 10.0),
-    "force_limit": (10.0, 65.0),
-    "activation_force": (5.0, 40.0),
-    "max_contact_speed": (0.1, 1.0),
-    "release_force": (0.0, 40.0),
-}
 
 
 @pytree_dataclass

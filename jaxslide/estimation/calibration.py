@@ -50,32 +50,32 @@ format of :mod:`jaxslide.estimation.dataset`, its metadata the split name and th
 ``metadata.json`` (format, version, this description, the config, the grid and the size of
 each file).
 
-Run ``jaxslide estimator generate --config configs/calibration.toml --out DIR``.
+Run ``jaxslide estimator generate --config configs/calibration.toml --out DIR``; the config
+(:class:`CalibrationConfig`) is read and checked by :mod:`jaxslide.config.calibration`.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import json
 import math
 from pathlib import Path
-from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+# load_calibration_config and calibration_config_from_dict are imported for the callers
+# that use them from here (jaxslide/cli.py, tests/test_calibration.py).
+from jaxslide.config.calibration import (PROFILES, CalibrationConfig,  # noqa: F401
+                                         calibration_config_from_dict, config_to_dict,
+                                         load_calibration_config)
 from jaxslide.geometry import BumperGeometry, contact_wrench
 from jaxslide.estimation.dataset import (DATASET_FORMAT, DATASET_VERSION, SAMPLE_RATE,
                                          CalibrationData, save_dataset)
-from jaxslide.model.params import BumperSensor, PlantParams
-from jaxslide.model.planar import (ARC_HALF_WIDTH, bumper_transmission, sensor_lag,
-                                   sensor_output)
-from jaxslide.model.scenarios import load_config
-from jaxslide.validate import ConfigError, check_choices, check_number, check_unknown
+from jaxslide.model.params import BumperSensor
+from jaxslide.model.planar import bumper_transmission, sensor_lag, sensor_output
 
-PROFILES = ("slow", "fast", "impulse", "pull")
 #: Rate of the calibration recording [Hz]; decimated by :data:`DECIMATION` to 200 Hz.
 GENERATION_RATE = 400.0
 DECIMATION = 2
@@ -94,161 +94,6 @@ IMPULSE_WIDTH = (0.02, 0.08)
 IMPULSE_GAP = (0.3, 0.8)
 #: Random stream ids (the second entry of the seed tuple).
 _STREAM_TRAIN, _STREAM_TEST, _STREAM_SPLIT = 0, 1, 2
-
-SENSOR_RANGES = {
-    "shell_mass": (0.0, 10.0), "bypass_base": (0.0, 1.0), "bypass_side": (0.0, 1.0),
-    "bypass_stiffening": (0.0, 1.0), "stiffening_force": (1.0, 1e4), "bypass_moment": (0.0, 1.0),
-    "lag": (0.0, 1.0), "crosstalk": (0.0, 1.0), "force_noise": (0.0, 100.0),
-    "moment_noise": (0.0, 10.0), "offset_scale": (0.0, 1000.0), "contact_height": (-0.5, 0.5),
-}
-GEOMETRY_RANGES = {"radius": (0.05, 2.0), "offset": (-2.0, 2.0)}
-
-
-@dataclasses.dataclass(frozen=True)
-class CalibrationConfig:
-    """Validated calibration-generator settings (a ``configs/calibration*.toml`` file).
-
-    angle_count: contact angles of the grid;  angle_half_width: they span ±this [rad]
-    heights: contact heights above the sensor origin (along z_R) [m]
-    profiles: profile types, a subset of :data:`PROFILES`
-    duration: length of each recording [s]
-    repetitions: recordings per grid point and profile for train + validation
-    test_repetitions: recordings per grid point for each profile's test set
-    validation_fraction: share of the training recordings held out (by recording)
-    seed: random seed of everything
-    push_force: largest slow / fast push [N];  pull_force: largest pull [N]
-    impulse_magnitudes: impulse peak forces [N]
-    tangential_ratio: largest |f_t / f_n| [-]
-    reference_force_noise, reference_moment_noise: the reference sensor's white noise std
-        [N], [N·m] (0: exact)
-    lag_substeps: backward-Euler sub-steps of the sensor lag per 400 Hz sample
-    sensor, geometry: the bumper sensor and geometry (default: ``PlantParams()``'s)
-    """
-
-    angle_count: int = 9
-    angle_half_width: float = math.radians(80.0)
-    heights: tuple[float, ...] = (-0.05, 0.0, 0.05, 0.10)
-    profiles: tuple[str, ...] = PROFILES
-    duration: float = 20.0
-    repetitions: int = 3
-    test_repetitions: int = 1
-    validation_fraction: float = 0.1
-    seed: int = 0
-    push_force: float = 150.0
-    pull_force: float = 60.0
-    impulse_magnitudes: tuple[float, ...] = (50.0, 100.0, 200.0, 300.0)
-    tangential_ratio: float = 0.3
-    reference_force_noise: float = 0.0
-    reference_moment_noise: float = 0.0
-    lag_substeps: int = 4
-    sensor: BumperSensor = PlantParams().sensor
-    geometry: BumperGeometry = PlantParams().geometry
-
-    def __post_init__(self):
-        sec = "calibration"
-        check_number(sec, "angle_count", self.angle_count, 1, 64, integer=True)
-        check_number(sec, "angle_half_width", self.angle_half_width, 0.0, float(ARC_HALF_WIDTH))
-        if not 1 <= len(self.heights) <= 16:
-            raise ConfigError(f"{sec}.heights: expected 1 to 16 heights, got {len(self.heights)}")
-        for i, h in enumerate(self.heights):
-            check_number(sec, f"heights[{i}]", h, -0.3, 0.3)
-        check_choices(sec, "profiles", self.profiles, PROFILES)
-        if len(set(self.profiles)) != len(self.profiles):
-            raise ConfigError(f"{sec}.profiles = {list(self.profiles)} lists a profile twice")
-        check_number(sec, "duration", self.duration, 1.0, 600.0)
-        check_number(sec, "repetitions", self.repetitions, 1, 100, integer=True)
-        check_number(sec, "test_repetitions", self.test_repetitions, 1, 100, integer=True)
-        check_number(sec, "validation_fraction", self.validation_fraction, 0.01, 0.5)
-        check_number(sec, "seed", self.seed, 0, 2**31 - 1, integer=True)
-        check_number(sec, "push_force", self.push_force, 1.0, 2000.0)
-        check_number(sec, "pull_force", self.pull_force, 1.0, 2000.0)
-        if not 1 <= len(self.impulse_magnitudes) <= 16:
-            raise ConfigError(f"{sec}.impulse_magnitudes: expected 1 to 16 magnitudes, got "
-                              f"{len(self.impulse_magnitudes)}")
-        for i, m in enumerate(self.impulse_magnitudes):
-            check_number(sec, f"impulse_magnitudes[{i}]", m, 1.0, 2000.0)
-        check_number(sec, "tangential_ratio", self.tangential_ratio, 0.0, 1.0)
-        check_number(sec, "reference_force_noise", self.reference_force_noise, 0.0, 100.0)
-        check_number(sec, "reference_moment_noise", self.reference_moment_noise, 0.0, 10.0)
-        check_number(sec, "lag_substeps", self.lag_substeps, 1, 64, integer=True)
-        _check_sensor(f"{sec}.sensor", self.sensor)
-        for name, (lo, hi) in GEOMETRY_RANGES.items():
-            check_number(f"{sec}.geometry", name, getattr(self.geometry, name), lo, hi)
-        per_profile = self.angle_count * len(self.heights) * self.repetitions
-        if per_profile < 2:
-            raise ConfigError(f"{sec}: angle_count × len(heights) × repetitions = {per_profile} "
-                              f"recordings per profile; at least 2 are needed to split "
-                              f"train and validation")
-
-    @property
-    def samples(self) -> int:
-        """Samples per recording at 200 Hz."""
-        return int(round(self.duration * SAMPLE_RATE))
-
-
-def _check_sensor(section: str, sensor: BumperSensor) -> None:
-    for name, (lo, hi) in SENSOR_RANGES.items():
-        check_number(section, name, getattr(sensor, name), lo, hi)
-    worst = sensor.bypass_base + sensor.bypass_side + sensor.bypass_stiffening
-    if worst >= 1.0:
-        raise ConfigError(f"{section}: bypass_base + bypass_side + bypass_stiffening = {worst} "
-                          f"must stay below 1 (the sensor must see part of every force)")
-
-
-_TUPLE_FIELDS = ("heights", "profiles", "impulse_magnitudes")
-
-
-def calibration_config_from_dict(table: dict[str, Any]) -> CalibrationConfig:
-    """Validate a calibration table; ``sensor`` and ``geometry`` sub-tables override fields of
-    :class:`BumperSensor` and :class:`BumperGeometry`. Unknown keys are errors."""
-    table = dict(table)
-    check_unknown("calibration", table, [f.name for f in dataclasses.fields(CalibrationConfig)])
-    for name, ranges in (("sensor", SENSOR_RANGES), ("geometry", GEOMETRY_RANGES)):
-        if name in table:
-            sub = table[name]
-            if not isinstance(sub, dict):
-                raise ConfigError(f"calibration.{name}: must be a table, got {sub!r}")
-            check_unknown(f"calibration.{name}", sub, ranges)
-            values = {k: float(check_number(f"calibration.{name}", k, v, *ranges[k]))
-                      for k, v in sub.items()}
-            table[name] = dataclasses.replace(_default(name), **values)
-    for name in _TUPLE_FIELDS:
-        if name in table:
-            if not isinstance(table[name], (list, tuple)):
-                raise ConfigError(f"calibration.{name}: expected a list, got {table[name]!r}")
-            table[name] = tuple(_as_float(v) if name != "profiles" else v for v in table[name])
-    for name in _FLOAT_FIELDS:
-        if name in table:
-            table[name] = _as_float(table[name])
-    return CalibrationConfig(**table)
-
-
-_FLOAT_FIELDS = [f.name for f in dataclasses.fields(CalibrationConfig) if f.type == "float"]
-
-
-def _as_float(value):
-    """TOML ``20`` for a float field is 20.0; anything else is left to the range check."""
-    return float(value) if isinstance(value, int) and not isinstance(value, bool) else value
-
-
-def _default(name: str):
-    return {f.name: f.default for f in dataclasses.fields(CalibrationConfig)}[name]
-
-
-def load_calibration_config(path: str | Path) -> CalibrationConfig:
-    """Read and validate a calibration TOML file; errors name the file and the field."""
-    try:
-        return calibration_config_from_dict(load_config(path))
-    except ConfigError as e:
-        raise ConfigError(f"{path}: {e}") from None
-
-
-def config_to_dict(config: CalibrationConfig) -> dict[str, Any]:
-    """The config as plain JSON/TOML values (inverse of :func:`calibration_config_from_dict`)."""
-    out = dataclasses.asdict(config)
-    for name in _TUPLE_FIELDS:
-        out[name] = list(out[name])
-    return out
 
 
 def grid_angles(config: CalibrationConfig) -> np.ndarray:

@@ -1,7 +1,7 @@
 """Training of the LSTM estimator (SPEC §8) with optax, and of the SVR baseline.
 
 ``jaxslide estimator train --config configs/estimator.toml --out DIR`` runs :func:`train`.
-The training config (TOML) has three tables, every field optional::
+The training config (TOML, read by :mod:`jaxslide.config.train`) has three tables, every field optional::
 
     [data]       # where the calibration data comes from (one of):
     calibration = "calibration.toml"   # generate it with this calibration config (default)
@@ -28,13 +28,10 @@ uninterrupted run (each epoch's shuffle is drawn from ``fold_in(seed, epoch)``).
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 import time
-import tomllib
 from pathlib import Path
-from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -43,138 +40,15 @@ import optax
 from tqdm import tqdm
 
 from jaxslide.checkpoint import load_checkpoint, save_checkpoint
+# load_train_config is imported for jaxslide/cli.py, which reads the config through here.
+from jaxslide.config import (CalibrationConfig, EstimatorTrainConfig, SVRConfig,  # noqa: F401
+                             TrainingConfig, load_calibration_config, load_train_config)
 from jaxslide.estimation import dataset as ds
 from jaxslide.estimation import lstm
-from jaxslide.validate import ConfigError, check_number, check_numbers, check_unknown
 
-DATA_SOURCES = ("calibration", "directory", "matlab")
-TRAINING_RANGES = {
-    "seed": (0, 2**31 - 1, True),
-    "epochs": (1, 100_000, True),
-    "batch_size": (1, 1 << 20, True),
-    "learning_rate": (1e-7, 1.0, False),
-    "final_learning_rate": (0.0, 1.0, False),
-    "huber_delta": (1e-4, 1e4, False),
-    "gradient_clip": (1e-6, 1e6, False),
-    "steps_per_call": (1, 100_000, True),
-    "checkpoint_every": (1, 100_000, True),
-    "validation_fraction": (0.01, 0.5, False),
-}
-SVR_RANGES = {
-    "max_samples": (0, 200_000, True),
-    "nu": (1e-3, 1.0, False),
-    "c": (1e-6, 1e9, False),
-    "validation_samples": (1, 10_000_000, True),
-}
-KERNEL_SCALE_RANGE = (1e-3, 1e3)
 #: Floor of the per-channel input scale [N, N·m]: channels that hardly move (cross-talk
 #: axes in small data sets) are not blown up.
 MIN_INPUT_SCALE = 1e-2
-
-
-@dataclasses.dataclass(frozen=True)
-class TrainingConfig:
-    """LSTM training settings (see the module docstring)."""
-
-    seed: int = 0
-    epochs: int = 8
-    batch_size: int = 256
-    learning_rate: float = 3e-3
-    final_learning_rate: float = 1e-4
-    huber_delta: float = 1.0
-    gradient_clip: float = 1.0
-    steps_per_call: int = 200
-    checkpoint_every: int = 1
-    #: Validation share of the MATLAB tests (split by test, seeded); generated calibration
-    #: data brings its own validation split.
-    validation_fraction: float = 0.1
-
-
-@dataclasses.dataclass(frozen=True)
-class SVRConfig:
-    """ν-SVR baseline settings: fit on ``max_samples`` random training samples (ν-SVR
-    training is O(n²): 15–50 s for 3 × 5,000 samples on 2 CPU cores, depending on the kernel
-    scale). For each output the kernel scale κ is chosen among ``kernel_scales`` by the error
-    std on ``validation_samples`` random validation samples (the published models use
-    κ = 0.56, MATLAB's heuristic on the paper's data). Box constraint ``c`` (absent: MATLAB
-    ``fitrsvm``'s default, IQR(target) / 1.349, which the published models' α suggest)."""
-
-    max_samples: int = 5000
-    nu: float = 0.5
-    c: float | None = None
-    kernel_scales: tuple[float, ...] = (0.56, 1.0, 2.0, 4.0)
-    validation_samples: int = 20000
-
-
-@dataclasses.dataclass(frozen=True)
-class EstimatorTrainConfig:
-    source: str = "calibration"
-    #: A path (calibration config or directory) or a tuple of MATLAB files; None for the
-    #: built-in default calibration config.
-    path: Any = None
-    training: TrainingConfig = TrainingConfig()
-    svr: SVRConfig = SVRConfig()
-
-    def to_dict(self) -> dict:
-        path = self.path
-        if isinstance(path, tuple):
-            path = [str(p) for p in path]
-        elif path is not None:
-            path = str(path)
-        table = {"data": {"source": self.source, "path": path},
-                 "training": dataclasses.asdict(self.training), "svr": dataclasses.asdict(self.svr)}
-        return json.loads(json.dumps(table))  # JSON types: compares equal to a re-read file
-
-
-def train_config_from_dict(table: dict, base: Path | None = None) -> EstimatorTrainConfig:
-    """Validated config; relative paths are resolved against ``base`` (the config's folder)."""
-    table = dict(table)
-    check_unknown("estimator config", table, ("data", "training", "svr"))
-    data = dict(table.get("data", {}))
-    check_unknown("data", data, DATA_SOURCES)
-    if len(data) > 1:
-        raise ConfigError(f"data: give one of {list(DATA_SOURCES)}, got {sorted(data)}")
-    source, path = "calibration", None
-    base = Path(".") if base is None else base
-    if data:
-        source, value = next(iter(data.items()))
-        if source == "matlab":
-            files = [value] if isinstance(value, str) else value
-            if not isinstance(files, list) or not files or not all(isinstance(f, str) for f in files):
-                raise ConfigError(f"data.matlab: expected a file name or a list of them, "
-                                  f"got {value!r}")
-            path = tuple(base / f for f in files)
-        else:
-            if not isinstance(value, str):
-                raise ConfigError(f"data.{source}: expected a path, got {value!r}")
-            path = base / value
-    training = TrainingConfig(**check_numbers("training", table.get("training", {}), TRAINING_RANGES))
-    if training.final_learning_rate > training.learning_rate:
-        raise ConfigError(f"training.final_learning_rate = {training.final_learning_rate} must "
-                          f"not exceed learning_rate = {training.learning_rate}")
-    svr_table = dict(table.get("svr", {}))
-    scales = svr_table.pop("kernel_scales", None)
-    svr_kwargs = check_numbers("svr", svr_table, {**SVR_RANGES, "kernel_scales": None})
-    if scales is not None:
-        if not isinstance(scales, list) or not scales:
-            raise ConfigError(f"svr.kernel_scales: expected a non-empty list of numbers in "
-                              f"{list(KERNEL_SCALE_RANGE)}, got {scales!r}")
-        svr_kwargs["kernel_scales"] = tuple(
-            float(check_number("svr", f"kernel_scales[{i}]", v, *KERNEL_SCALE_RANGE))
-            for i, v in enumerate(scales))
-    svr = SVRConfig(**svr_kwargs)
-    return EstimatorTrainConfig(source=source, path=path, training=training, svr=svr)
-
-
-def load_train_config(path) -> EstimatorTrainConfig:
-    path = Path(path)
-    if not path.is_file():
-        raise ConfigError(f"estimator config {path} does not exist")
-    try:
-        table = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as e:
-        raise ConfigError(f"{path}: not valid TOML: {e}") from None
-    return train_config_from_dict(table, base=path.parent)
 
 
 # ---------------------------------------------------------------------------------------
@@ -201,8 +75,8 @@ def load_training_data(config: EstimatorTrainConfig, out: Path | None = None
         cached = out / "data" if out is not None else None
         if cached is not None and (cached / "train.npz").is_file():
             return ds.load_splits(cached)
-        cal = (calibration.CalibrationConfig() if config.path is None
-               else calibration.load_calibration_config(config.path))
+        cal = (CalibrationConfig() if config.path is None
+               else load_calibration_config(config.path))
         splits = calibration.generate_calibration(cal)
         if cached is not None:
             calibration.write_calibration(cached, splits, cal)

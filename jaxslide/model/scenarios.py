@@ -2,17 +2,16 @@
 
 A scenario is one robot driving a linear DS towards an attractor while ``P`` pedestrians
 stand, walk or step into its path. Every leaf has a leading batch axis ``(N, ...)``.
-The config (a TOML file in ``configs/``) is the one validated boundary: each bad field is
-reported with its name, its value and the allowed range, before anything is traced.
+:class:`ScenarioConfig` checks its fields against :data:`jaxslide.ranges.SCENARIOS` when
+built, so that a bad value fails with its name, its value and the allowed range before
+anything is traced; the ``[scenarios]`` table of a config file is parsed by
+:mod:`jaxslide.config`.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
-import tomllib
-from pathlib import Path
-from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -21,8 +20,9 @@ import numpy as np
 from jaxslide.geometry import QOLO_BUMPER_OFFSET, QOLO_BUMPER_RADIUS
 from jaxslide.model.params import ISO_SHIN_STIFFNESS
 from jaxslide.pytree import pytree_dataclass
-from jaxslide.validate import (ConfigError, check_choices, check_number, check_range,
-                               check_unknown, check_weights)
+from jaxslide.ranges import SCENARIOS
+from jaxslide.validate import (ConfigError, check_choices, check_entries, check_fields,
+                               check_range, check_weights)
 
 PEDESTRIAN_TYPES = ("adult", "child")
 BEHAVIOURS = ("static", "walking", "adversarial")
@@ -122,52 +122,24 @@ class ScenarioConfig:
     jitter: float = 0.1
 
     def __post_init__(self):
-        sec = "scenarios"
-        check_number(sec, "count", self.count, 1, 1_000_000, integer=True)
-        check_number(sec, "seed", self.seed, 0, 2**31 - 1, integer=True)
-        check_number(sec, "bystanders", self.bystanders, 0, 16, integer=True)
+        sec, r = "scenarios", SCENARIOS
+        check_fields(sec, self, r, ("count", "seed", "bystanders", "adversarial_step_speed",
+                                    "attractor_distance", "approach_time", "jitter"))
         if not self.speeds and self.speed_range is None:
             raise ConfigError("scenarios.speeds: give at least one speed, or speed_range")
-        for i, s in enumerate(self.speeds):
-            check_number(sec, f"speeds[{i}]", s, 0.05, 1.5)
+        check_entries(sec, "speeds", self.speeds, *r["speeds"])
         if self.speed_range is not None:
-            check_range(sec, "speed_range", self.speed_range, 0.05, 1.5)
-        check_range(sec, "impact_angle_range", self.impact_angle_range, -math.pi / 2, math.pi / 2)
+            check_range(sec, "speed_range", self.speed_range, *r["speed_range"])
+        check_range(sec, "impact_angle_range", self.impact_angle_range, *r["impact_angle_range"])
         check_choices(sec, "pedestrian_types", self.pedestrian_types, PEDESTRIAN_TYPES)
         check_weights(sec, "pedestrian_weights", self.pedestrian_weights,
-                      len(self.pedestrian_types))
+                      len(self.pedestrian_types), *r["pedestrian_weights"])
         check_choices(sec, "behaviours", self.behaviours, BEHAVIOURS)
-        check_weights(sec, "behaviour_weights", self.behaviour_weights, len(self.behaviours))
-        check_range(sec, "walking_speed_range", self.walking_speed_range, 0.0, 2.5)
-        check_number(sec, "adversarial_step_speed", self.adversarial_step_speed, 0.5, 5.0)
-        check_number(sec, "attractor_distance", self.attractor_distance, 1.0, 50.0)
-        check_number(sec, "approach_time", self.approach_time, 0.2, 10.0)
-        check_range(sec, "friction_range", self.friction_range, 0.0, 1.5)
-        check_number(sec, "jitter", self.jitter, 0.0, 0.5)
-
-
-_TUPLE_FIELDS = {f.name for f in dataclasses.fields(ScenarioConfig)
-                 if "tuple" in str(f.type)}
-
-
-def scenario_config_from_dict(table: dict[str, Any]) -> ScenarioConfig:
-    """Validate a ``[scenarios]`` table; unknown keys are errors (a typo must not pass)."""
-    check_unknown("scenarios", table, [f.name for f in dataclasses.fields(ScenarioConfig)])
-    values = {k: tuple(v) if k in _TUPLE_FIELDS and isinstance(v, list) else v
-              for k, v in table.items()}
-    return ScenarioConfig(**values)
-
-
-def load_config(path: str | Path) -> dict[str, Any]:
-    """Read a TOML config file, with the file name in any parse error."""
-    path = Path(path)
-    try:
-        with path.open("rb") as f:
-            return tomllib.load(f)
-    except FileNotFoundError:
-        raise ConfigError(f"config file not found: {path}") from None
-    except tomllib.TOMLDecodeError as e:
-        raise ConfigError(f"{path}: not valid TOML: {e}") from None
+        check_weights(sec, "behaviour_weights", self.behaviour_weights, len(self.behaviours),
+                      *r["behaviour_weights"])
+        check_range(sec, "walking_speed_range", self.walking_speed_range,
+                    *r["walking_speed_range"])
+        check_range(sec, "friction_range", self.friction_range, *r["friction_range"])
 
 
 def _pedestrian_columns(types: np.ndarray, jitter: np.ndarray) -> dict[str, np.ndarray]:

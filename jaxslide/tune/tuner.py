@@ -42,7 +42,6 @@ import dataclasses
 import json
 import time
 from pathlib import Path
-from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -51,142 +50,19 @@ import optax
 from tqdm import tqdm
 
 from jaxslide.checkpoint import load_checkpoint, save_checkpoint
-from jaxslide.config import RunConfig, run_config_from_dict
+from jaxslide.config import TuneConfig, TuneSettings
 from jaxslide.metrics import METRIC_NAMES
-from jaxslide.model.scenarios import PEDESTRIAN_TYPES, generate_scenarios, load_config
+from jaxslide.model.scenarios import PEDESTRIAN_TYPES, generate_scenarios
 from jaxslide.sharding import shard_scenarios
 from jaxslide.simulate import SimConfig, SimParams, simulate
 from jaxslide.tune import gains as gain_map
-from jaxslide.tune.objective import (TERMS, Objective, ObjectiveWeights, aggregate,
-                                     objective_terms, scenario_costs, start_distance)
-from jaxslide.validate import (ConfigError, check_choice, check_number, check_numbers,
-                               check_unknown)
+from jaxslide.tune.objective import aggregate, objective_terms, scenario_costs, start_distance
 
-METHODS = ("adam", "cmaes")
-SCHEDULES = ("constant", "cosine")
 #: The cosine schedule ends at this fraction of the learning rate.
 COSINE_FLOOR = 0.1
-EVAL_MODES = ("exact", "smooth")
-SETTING_RANGES = {
-    "steps": (1, 100_000, True),
-    "learning_rate": (1e-6, 10.0, False),
-    "gradient_clip": (1e-6, 1e6, False),
-    "eval_count": (1, 1_000_000, True),
-    "eval_every": (1, 100_000, True),
-    "checkpoint_every": (1, 100_000, True),
-    "seed": (0, 2**31 - 1, True),
-    "population": (2, 1024, True),
-    "sigma": (1e-3, 10.0, False),
-    "scenario_clip": (0.01, 1.0, False),
-    "screen": (0, 4096, True),
-    "patience": (0, 100_000, True),
-    "tolerance": (0.0, 1.0, False),
-}
 REPORT_METRICS = ("peak_force", "mean_force", "std_force", "transient_time",
                   "time_above_quasi_static", "impulse_above_quasi_static", "progress",
                   "frozen_time", "secondary_collisions", "hull_contact_time")
-
-
-@dataclasses.dataclass(frozen=True)
-class TuneSettings:
-    """The ``[tune]`` table.
-
-    method: ``adam`` (gradients) or ``cmaes``;  gains: the SPEC §4 names tuned
-    steps: optimiser steps (CMA-ES: generations);  learning_rate: Adam's, on z
-    schedule: ``constant`` or ``cosine`` (to COSINE_FLOOR × learning_rate at ``steps``)
-    gradient_clip: global-norm clip;  eval_count: held-out scenarios
-    eval_every, checkpoint_every: in steps;  eval_mode: controller mode of the evaluation
-    seed: of the minibatch stream, the held-out set and CMA-ES
-    population: CMA-ES candidates per generation;  sigma: CMA-ES initial step size on z
-    scenario_clip: each scenario's gradient is clipped to this quantile of the batch's
-        per-scenario gradient norms before averaging (1: the plain gradient of the objective;
-        see :func:`clipped_gradient`)
-    screen: before optimising, score this many quasi-random gain sets (scrambled Sobol over
-        the tuned gains' ranges) and the starting gains on one minibatch, and start from the
-        best (0: start from the config's gains); for either method (see :func:`screen_start`)
-    patience, tolerance: stop once the best held-out objective has not improved by more than
-        ``tolerance`` (relative) over ``patience`` evaluations in a row (0: run all steps)
-    """
-
-    method: str = "adam"
-    gains: tuple[str, ...] = gain_map.DEFAULT_TUNED
-    steps: int = 40
-    learning_rate: float = 0.15
-    schedule: str = "constant"
-    gradient_clip: float = 1.0
-    eval_count: int = 256
-    eval_every: int = 5
-    checkpoint_every: int = 5
-    eval_mode: str = "exact"
-    seed: int = 0
-    population: int = 8
-    sigma: float = 0.5
-    scenario_clip: float = 0.5
-    screen: int = 0
-    patience: int = 0
-    tolerance: float = 1e-3
-
-
-@dataclasses.dataclass(frozen=True)
-class TuneConfig:
-    run: RunConfig
-    settings: TuneSettings = TuneSettings()
-    objective: Objective = Objective()
-    source: dict = dataclasses.field(default_factory=dict)  # the config as read
-
-
-def tune_config_from_dict(table: dict[str, Any]) -> TuneConfig:
-    table = dict(table)
-    tune_table = dict(table.pop("tune", {}))
-    objective_table = dict(table.pop("objective", {}))
-    run = run_config_from_dict(table)
-    if run.params.controller.kind != "sliding_ds":
-        raise ConfigError(f"controller.kind = {run.params.controller.kind!r}: the tuner tunes "
-                          f"the sliding_ds gains")
-    known = [f.name for f in dataclasses.fields(TuneSettings)]
-    check_unknown("tune", tune_table, known)
-    kwargs: dict[str, Any] = {}
-    numbers = {}
-    for name, value in tune_table.items():
-        if name == "method":
-            kwargs[name] = check_choice("tune", name, value, METHODS)
-        elif name == "schedule":
-            kwargs[name] = check_choice("tune", name, value, SCHEDULES)
-        elif name == "eval_mode":
-            kwargs[name] = check_choice("tune", name, value, EVAL_MODES)
-        elif name == "gains":
-            if not isinstance(value, list):
-                raise ConfigError(f"tune.gains: expected a list of names, got {value!r}")
-            try:
-                kwargs[name] = gain_map.check_tuned(value)
-            except ValueError as e:
-                raise ConfigError(f"tune.{e}") from None
-        else:
-            numbers[name] = value
-    kwargs.update(check_numbers("tune", numbers, SETTING_RANGES))
-    weights_table = dict(objective_table.pop("weights", {}))
-    check_unknown("objective", objective_table, ("risk", "cvar_fraction"))
-    check_unknown("objective.weights", weights_table, TERMS)
-    weights = ObjectiveWeights(**{k: float(check_number("objective.weights", k, v, 0.0, 1e6))
-                                  for k, v in weights_table.items()})
-    obj_kwargs: dict[str, Any] = {"weights": weights}
-    if "risk" in objective_table:
-        obj_kwargs["risk"] = check_choice("objective", "risk", objective_table["risk"],
-                                          ("mean", "cvar"))
-    if "cvar_fraction" in objective_table:
-        obj_kwargs["cvar_fraction"] = float(check_number(
-            "objective", "cvar_fraction", objective_table["cvar_fraction"], 1e-3, 1.0))
-    return TuneConfig(run=run, settings=TuneSettings(**kwargs),
-                      objective=Objective(**obj_kwargs))
-
-
-def load_tune_config(path) -> TuneConfig:
-    table = load_config(path)
-    try:
-        config = tune_config_from_dict(table)
-    except ConfigError as e:
-        raise ConfigError(f"{path}: {e}") from None
-    return dataclasses.replace(config, source=table)
 
 
 # ---------------------------------------------------------------------------------------

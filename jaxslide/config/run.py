@@ -1,0 +1,160 @@
+"""A run config (``configs/default.toml``) → :class:`RunConfig`: the simulator's parameters,
+static settings and scenario distribution.
+
+Up to three tables, every field optional (the defaults are those of the dataclasses;
+``configs/default.toml`` spells them all out)::
+
+    [scenarios]     # ScenarioConfig: how many collision scenarios, which conditions
+    [simulation]    # SimConfig: horizon [s], substeps, latency_steps, estimator, and the
+                    # estimator's files: estimator_weights (lstm) or svr (prefix)
+    [controller]    # kind, mode, temperature, speed_bound, hysteresis
+    [controller.gains]   # SlidingDSGains, each within GAIN_RANGES (SPEC §4), F_r ≤ F_a ≤ F_n
+
+The tune config holds these same tables (:mod:`jaxslide.config.tune`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Any
+
+from jaxslide.config.read import as_float, load, sub_table
+from jaxslide.control.smooth import MODES
+from jaxslide.control.sliding_ds import CONTROLLERS, SPEED_BOUNDS, ControllerParams, SlidingDSGains
+from jaxslide.estimation.estimators import ESTIMATORS
+from jaxslide.model.scenarios import ScenarioConfig
+from jaxslide.ranges import CONTROLLER, GAIN_RANGES, SIMULATION
+from jaxslide.simulate import SimConfig, SimParams
+from jaxslide.validate import ConfigError, check_choice, check_number, check_unknown
+
+#: [simulation] fields naming the learned estimator's files, per estimator; relative paths
+#: are taken from the config file's folder.
+ESTIMATOR_FILES = {"estimator_weights": "lstm", "svr": "svr"}
+
+
+@dataclasses.dataclass(frozen=True)
+class RunConfig:
+    params: SimParams
+    sim: SimConfig
+    scenarios: ScenarioConfig
+
+
+def check_gains(gains: SlidingDSGains, section: str = "controller.gains") -> SlidingDSGains:
+    """The order of the force thresholds, F_r ≤ F_a ≤ F_n: below F_a the law switches itself
+    off before reaching the force it regulates to; above F_a, F_r would release it before it
+    engages (with hysteresis). Returns ``gains``."""
+    fr, fa, fn = (float(g) for g in (gains.release_force, gains.activation_force,
+                                     gains.force_limit))
+    if fr > fa:
+        raise ConfigError(f"{section}.release_force = {fr} must not exceed "
+                          f"activation_force = {fa} (allowed: release_force ≤ activation_force)")
+    if fn < fa:
+        raise ConfigError(f"{section}.force_limit = {fn} must not be below "
+                          f"activation_force = {fa} (allowed: force_limit ≥ activation_force)")
+    return gains
+
+
+def gains_from_dict(table: dict[str, Any], section: str = "controller.gains") -> SlidingDSGains:
+    """SlidingDSGains from a table; each gain within its SPEC §4 range, and
+    :func:`check_gains`."""
+    check_unknown(section, table, GAIN_RANGES)
+    values = {k: float(check_number(section, k, v, *GAIN_RANGES[k])) for k, v in table.items()}
+    return check_gains(SlidingDSGains(**values), section)
+
+
+def controller_from_dict(table: dict[str, Any]) -> ControllerParams:
+    """The [controller] table and its [controller.gains]."""
+    gains = gains_from_dict(sub_table(table, "gains", "controller"))
+    table = {k: v for k, v in table.items() if k != "gains"}
+    check_unknown("controller", table, ("kind", "mode", "speed_bound", "hysteresis", *CONTROLLER))
+    kwargs: dict[str, Any] = {}
+    for name, choices in (("kind", CONTROLLERS), ("mode", MODES), ("speed_bound", SPEED_BOUNDS)):
+        if name in table:
+            kwargs[name] = check_choice("controller", name, table[name], choices)
+    for name, r in CONTROLLER.items():
+        if name in table:
+            kwargs[name] = float(check_number("controller", name, table[name], *r))
+    if "hysteresis" in table:
+        if not isinstance(table["hysteresis"], bool):
+            raise ConfigError(f"controller.hysteresis: expected true or false, got "
+                              f"{table['hysteresis']!r}")
+        kwargs["hysteresis"] = table["hysteresis"]
+    return ControllerParams(sliding=gains, **kwargs)
+
+
+def simulation_from_dict(table: dict[str, Any]) -> SimConfig:
+    """The [simulation] table, less the estimator's files; SimConfig checks the ranges."""
+    table = {k: v for k, v in table.items() if k not in ESTIMATOR_FILES}
+    check_unknown("simulation", table, (*SIMULATION, "estimator"))
+    kwargs = {k: as_float(v) if not SIMULATION[k].integer else v
+              for k, v in table.items() if k in SIMULATION}
+    if "estimator" in table:
+        kwargs["estimator"] = check_choice("simulation", "estimator", table["estimator"],
+                                           sorted(ESTIMATORS))
+    return SimConfig(**kwargs)
+
+
+def scenario_config_from_dict(table: dict[str, Any]) -> ScenarioConfig:
+    """The [scenarios] table; ScenarioConfig checks the ranges. Unknown keys are errors (a
+    typo must not pass)."""
+    fields = {f.name: f for f in dataclasses.fields(ScenarioConfig)}
+    check_unknown("scenarios", table, fields)
+    values = {}
+    for name, value in table.items():
+        if "tuple" in str(fields[name].type):
+            if not isinstance(value, list):
+                raise ConfigError(f"scenarios.{name}: expected a list, got {value!r}")
+            value = tuple(value)
+        values[name] = value
+    return ScenarioConfig(**values)
+
+
+def estimator_weights_from_dict(table: dict[str, Any], estimator: str, base: Path):
+    """SimParams.estimator for ``estimator`` from the [simulation] table's file fields."""
+    for field, owner in ESTIMATOR_FILES.items():
+        if field in table and owner != estimator:
+            raise ConfigError(f"simulation.{field} is only used with estimator = {owner!r} "
+                              f"(estimator is {estimator!r})")
+        if field in table and not isinstance(table[field], str):
+            raise ConfigError(f"simulation.{field}: expected a path, got {table[field]!r}")
+    try:
+        if estimator == "lstm":
+            from jaxslide.estimation.lstm import load_weights
+            if "estimator_weights" not in table:
+                raise ConfigError("simulation.estimator = 'lstm' needs estimator_weights = "
+                                  "\"FILE\" (from jaxslide estimator train or import-tflite)")
+            return load_weights(base / table["estimator_weights"])
+        if estimator == "svr":
+            from jaxslide.estimation.svr import load_svr
+            if "svr" not in table:
+                raise ConfigError("simulation.estimator = 'svr' needs svr = \"PREFIX\" "
+                                  "(PREFIX_Fx.npz, PREFIX_Fy.npz, PREFIX_Tz.npz)")
+            return load_svr(base / table["svr"])
+    except (ValueError, FileNotFoundError) as e:
+        if isinstance(e, ConfigError):
+            raise
+        raise ConfigError(f"simulation: {e}") from None
+    return None
+
+
+RUN_TABLES = ("scenarios", "simulation", "controller")
+
+
+def run_config_from_dict(data: dict[str, Any], base: str | Path = ".") -> RunConfig:
+    """The run config of a whole file's top-level table. base: folder that relative file
+    paths in the config are taken from."""
+    check_unknown("config", data, RUN_TABLES)
+    scenarios, simulation, controller = (sub_table(data, k, "") for k in RUN_TABLES)
+    sim = simulation_from_dict(simulation)
+    weights = estimator_weights_from_dict(simulation, sim.estimator, Path(base))
+    return RunConfig(
+        params=SimParams(controller=controller_from_dict(controller), estimator=weights),
+        sim=sim,
+        scenarios=scenario_config_from_dict(scenarios),
+    )
+
+
+def load_run_config(path: str | Path) -> RunConfig:
+    """Read and validate a run config file; errors name the file and the field."""
+    return load(path, run_config_from_dict, base=Path(path).parent)
