@@ -140,9 +140,9 @@ def test_gradient_quality_clip_is_the_tuners_clipped_gradient():
     import jax
     import jax.numpy as jnp
 
+    from jaxslide.config import tune_config_from_dict
     from jaxslide.control.sliding_ds import SlidingDSGains
     from jaxslide.tune import gains as gain_map
-    from jaxslide.config import tune_config_from_dict
     from jaxslide.tune import tuner
 
     sys.path.insert(0, str(ROOT / "benchmarks"))
