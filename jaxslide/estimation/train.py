@@ -1,7 +1,8 @@
 """Training of the LSTM estimator (SPEC §8) with optax, and of the SVR baseline.
 
 ``jaxslide estimator train --config configs/estimator.toml --out DIR`` runs :func:`train`.
-The training config (TOML, read by :mod:`jaxslide.config.train`) has three tables, every field optional::
+The training config (TOML, read by :mod:`jaxslide.config.train`) has three tables, every
+field optional::
 
     [data]       # where the calibration data comes from (one of):
     calibration = "calibration.toml"   # generate it with this calibration config (default)
