@@ -208,17 +208,10 @@ def _estimator_import_tflite(args) -> int:
 
 
 def _tune(args) -> int:
-    from jaxslide.tune.tuner import load_tune_config, tune
+    from jaxslide.config import load_tune_config, with_overrides
+    from jaxslide.tune.tuner import tune
 
-    config = load_tune_config(args.config)
-    if args.method:
-        import dataclasses
-        config = dataclasses.replace(
-            config, settings=dataclasses.replace(config.settings, method=args.method))
-    if args.steps:
-        import dataclasses
-        config = dataclasses.replace(
-            config, settings=dataclasses.replace(config.settings, steps=args.steps))
+    config = with_overrides(load_tune_config(args.config), method=args.method, steps=args.steps)
     s = config.settings
     print(f"tuning {', '.join(s.gains)} with {s.method}: {s.steps} steps of "
           f"{config.run.scenarios.count} scenarios, {config.run.sim.horizon} s horizon, "
@@ -361,30 +354,29 @@ class OutputError(ValueError):
     """An output path that cannot be written: reported before any work is done."""
 
 
-def prepare_output_dir(path: str) -> Path:
-    """Create the output folder ``path`` (and its parents) before any work, so that a bad
-    ``--out`` fails at once instead of after the computation."""
+def check_output_dir(path: str) -> Path:
+    """Check, before any work, that the output folder ``path`` can be created or written: no
+    part of it is a file, and its nearest existing folder is writable. Nothing is created
+    here (a run that fails on its config leaves no folder behind)."""
     out = Path(path)
     for folder in (out, *out.parents):
-        if folder.exists() and not folder.is_dir():
-            where = "is" if folder == out else f"lies under {folder}, which is"
-            raise OutputError(f"--out {path}: {where} a file, not a folder")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise OutputError(f"--out {path}: cannot create the folder ({e.strerror})") from None
-    if not os.access(out, os.W_OK):
-        raise OutputError(f"--out {path}: the folder is not writable")
+        if folder.exists():
+            if not folder.is_dir():
+                where = "is" if folder == out else f"lies under {folder}, which is"
+                raise OutputError(f"--out {path}: {where} a file, not a folder")
+            if not os.access(folder, os.W_OK | os.X_OK):
+                raise OutputError(f"--out {path}: {folder} is not writable")
+            break
     return out
 
 
 def check_output_file(path: str, flag: str = "--out") -> Path:
-    """Check that the file ``path`` can be written (its folder is created), before any work."""
+    """Check, before any work, that the file ``path`` can be written (see
+    :func:`check_output_dir` for its folder)."""
     out = Path(path)
     if out.is_dir():
         raise OutputError(f"{flag} {path}: is a folder; give a file name")
-    if out.parent != Path("."):
-        prepare_output_dir(str(out.parent))
+    check_output_dir(str(out.parent))
     return out
 
 
@@ -397,7 +389,7 @@ def _check_outputs(args) -> None:
         if args.func.__name__ in FILE_OUTPUTS:
             check_output_file(args.out)
         else:
-            prepare_output_dir(args.out)
+            check_output_dir(args.out)
     if getattr(args, "json", None):
         check_output_file(args.json, "--json")
 

@@ -150,7 +150,7 @@ def test_start_distance_is_from_the_planners_look_ahead_point():
     got = start_distance(SimParams(), sc, SimConfig())
     np.testing.assert_allclose(got, expected, rtol=1e-6)
     # and the metric's progress is measured from the same point: at t = 0 nothing moved.
-    m = simulate(SimParams(), sc, SimConfig(horizon=0.005)).metrics
+    m = simulate(SimParams(), sc, SimConfig(horizon=0.01)).metrics
     assert np.all(np.abs(np.asarray(m.progress)) < 0.01)
 
 
@@ -172,3 +172,16 @@ def test_gradients_reach_the_planners_parameters():
         fd = float((progress(gain + h) - progress(gain - h)) / (2 * h))
     assert abs(g) > 1e-3
     np.testing.assert_allclose(g, fd, rtol=PLANNER_FD_RTOL)
+
+
+def test_the_config_file_names_the_stages(tmp_path):
+    from jaxslide.config import ConfigError, load_run_config
+
+    path = tmp_path / "c.toml"
+    path.write_text('[simulation]\nbackend = "planar"\nplanner = "linear_ds"\n')
+    sim = load_run_config(path).sim
+    assert (sim.backend, sim.planner) == ("planar", "linear_ds")
+    path.write_text('[simulation]\nplanner = "modulated_ds"\n')
+    with pytest.raises(ConfigError, match=r"simulation.planner = 'modulated_ds' is not one of "
+                                          r"\['linear_ds'\]"):
+        load_run_config(path)
