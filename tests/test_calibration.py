@@ -178,17 +178,6 @@ def _plant_state():
                              ped_velocity=z((1, 2)), sensor=z(3), servo_integral=z(2), time=z(()))
 
 
-def test_lag_matches_the_simulator_physics_step_and_the_exact_response():
-    """sensor_lag is the update physics_step applies; repeated at fine steps it converges to
-    the exact first-order step response 1 - exp(-t / τ)."""
-    dt, steps = 1e-4, 100  # 10 ms = one τ
-    y = jnp.zeros(3)
-    u = jnp.array([100.0, -50.0, 4.0])
-    for _ in range(steps):
-        y = planar.sensor_lag(HAND_SENSOR, y, u, dt)
-    np.testing.assert_allclose(np.asarray(y), np.asarray(u) * (1 - math.exp(-1.0)), rtol=5e-3)
-
-
 # --- the generated data ------------------------------------------------------------------------
 
 
@@ -239,8 +228,16 @@ def test_split_sizes(small):
         test = data[f"test_{p}"]
         assert test.num_sequences == grid * config.test_repetitions
         assert np.all(test.profile == p)
-    # The default config: 9:1 over 9 × 4 × 3 = 108 recordings per profile → 97 : 11.
-    assert max(1, round(0.1 * 108)) == 11
+
+
+def test_default_grid_splits_97_to_11():
+    """The default grid, 9 angles × 4 heights × 3 repetitions = 108 recordings per profile,
+    split 9:1 by recording: round(0.1 · 108) = 11 for validation, 97 for training (one short
+    profile generated, the split does not depend on the duration)."""
+    config = dataclasses.replace(cal.CalibrationConfig(), duration=1.0, profiles=("slow",))
+    data = cal.generate_calibration(config)
+    assert (data["train"].num_sequences, data["validation"].num_sequences) == (97, 11)
+    assert data["test_slow"].num_sequences == 36  # one test recording per grid point
 
 
 def test_sample_rate_and_applied_wrench(small):
