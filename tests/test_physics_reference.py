@@ -39,7 +39,7 @@ ONSET_RTOL = 5e-5
 #: integral's update (~1e-6 relative). Relative.
 SINGLE_STEP_RTOL = 1e-4
 #: Forces [N] that should vanish analytically (tangential force of a head-on contact, the
-#: pull of a separating contact, 0.05·softplus(-40) ≈ 2e-19 N): float32 rounding of ~100 N.
+#: pull of a separating contact, 75 N · 0.05 softplus(-40) ≈ 2e-17 N): float32 rounding of ~100 N.
 FORCE_ATOL = 1e-4
 #: Explicit-Euler error of the servo's linear step response at the simulator's sub-step
 #: dt = 1.25 ms: for a mode e^(st) the global error is ≈ s² dt t e^(st) / 2, at most
