@@ -96,7 +96,7 @@ THIGH_SERIES_STIFFNESS = 3703.7037
 #: The contact parameters the hand-worked numbers use (equal to the defaults, spelled out so
 #: a change of default does not silently change what these tests check).
 CONTACT = ContactModel(padding_stiffness=4.0e3, damping_ratio=3.0, onset_width=1e-3,
-                       friction=0.3, friction_speed=0.02)
+                       friction_speed=0.02)
 SENSOR = BumperSensor(bypass_base=0.10, bypass_side=0.20, bypass_stiffening=0.15,
                       stiffening_force=150.0, bypass_moment=0.3, lag=0.01)
 #: A servo that is off: no integral, no anti-windup, and a proportional gain so small that
@@ -220,8 +220,8 @@ def test_regularised_coulomb_friction(slip, tanh_value):
     γ = 0. The pedestrian moving at -slip along y makes the bumper slip at +slip past it;
     friction on the robot opposes that: with the scenario's μ = 0.4, f_t = -0.4 · 75 N ·
     tanh(slip / 0.02) (-13.864 N at 1 cm/s, -30 N at the limit), along +y in W, and f_n stays
-    75 N (δ̇ = 0). μ is the scenario's (drawn per scenario), not ContactModel.friction
-    (0.3 here)."""
+    75 N (δ̇ = 0). μ is the scenario's (drawn per scenario): 0.4 here, not the generator's
+    default range."""
     c = contact(scenario(at_contact(0.0, 0.02), (0.0, -slip), friction=0.4))
     expected = -0.4 * 75.0 * tanh_value
     np.testing.assert_allclose(float(c.normal_force[0]), 75.0, rtol=CONTACT_RTOL)

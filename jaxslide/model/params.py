@@ -66,16 +66,16 @@ class ContactModel:
 
     f_n = k δ_s (1 + β δ̇)_+, δ_s = w softplus(δ / w), k = series(k_body, k_padding):
     a Hunt–Crossley-type force that is zero out of contact, rises smoothly at the onset
-    and is never pulling. Friction f_t = -μ f_n tanh(v_t / ε).
+    and is never pulling. Friction f_t = -μ f_n tanh(v_t / ε), with the Coulomb μ of the
+    scenario (``Scenarios.friction``: it varies with the pedestrian's clothing).
 
     padding_stiffness: () bumper padding + shell [N/m];  damping_ratio: () β [s/m]
-    onset_width: () w [m];  friction: () μ;  friction_speed: () ε [m/s]
+    onset_width: () w [m];  friction_speed: () ε [m/s]
     """
 
     padding_stiffness: float = 4.0e3
     damping_ratio: float = 3.0
     onset_width: float = 1e-3
-    friction: float = 0.3
     friction_speed: float = 0.02
 
 
