@@ -51,6 +51,7 @@ f = Σ_p on_arc_p f_p taken with the smooth arc weight:
 from __future__ import annotations
 
 import dataclasses
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -90,7 +91,7 @@ class MetricState:
     settle_time: jnp.ndarray
     phase: jnp.ndarray  # (3,) count, sum, sum of squares over the sliding phase
     contact: jnp.ndarray  # (3,) the same over all contact samples after onset
-    iso: jnp.ndarray  # (4,) time/impulse above quasi-static, time/impulse above transient
+    iso: jnp.ndarray  # (len(ISO_INTEGRALS),) the ISO exposure integrals, by name there
     frozen_time: jnp.ndarray
     arrived: jnp.ndarray
     arrival_time: jnp.ndarray
@@ -101,52 +102,92 @@ class MetricState:
     episodes: jnp.ndarray  # (P,)
     hull_time: jnp.ndarray
     hull_peak: jnp.ndarray
-    soft: jnp.ndarray  # (7,) the SURROGATE_NAMES integrals, then ∫ c (f - F_n)² dt
+    soft: jnp.ndarray  # (len(SOFT_INTEGRALS),) the smooth surrogates' integrals, by name there
+
+    def integral(self, name: str) -> jnp.ndarray:
+        """The accumulated integral ``name`` of ISO_INTEGRALS or SOFT_INTEGRALS."""
+        if name in ISO_INTEGRALS:
+            return self.iso[ISO_INTEGRALS.index(name)]
+        return self.soft[SOFT_INTEGRALS.index(name)]
 
 
+#: The time integrals ∫ rate dt that MetricState accumulates, by name: the rate of each is
+#: given by name in :func:`update_metric_state`, and an integral named like a Metrics field
+#: is that metric as it stands (adding one: a name here, its rate, and the Metrics field).
+#: They are stored as two vectors, in these orders: the XLA CPU fusion of one vector update
+#: per group is what fixes the float32 rounding of these sums (separate scalar carries
+#: round some of them 1 ulp differently in smooth mode).
+ISO_INTEGRALS = ("time_above_quasi_static", "impulse_above_quasi_static",
+                 "time_above_transient", "impulse_above_transient")
 SURROGATE_NAMES = ("soft_time_above_quasi_static", "soft_out_of_band_time", "soft_frozen_time",
                    "hull_impulse", "bystander_impulse", "soft_sliding_time")
+#: The surrogates, then ∫ c (f - F_n)² dt [N²·s] (the numerator of soft_force_rms).
+SOFT_INTEGRALS = SURROGATE_NAMES + ("soft_squared_force_error",)
 #: Added to the soft sliding time in the RMS's denominator: bounded without contact [s].
 SLIDING_TIME_FLOOR = 0.05
 #: soft_force_rms is at least this [N] (its square root stays differentiable without contact).
 RMS_FLOOR = 1e-3
 
 
+def metric_field(unit: str = "", *, piecewise_constant: bool = False,
+                 indicator: bool = False) -> Any:
+    """A field of :class:`Metrics` with its metadata: the ``unit`` of the value ("-" for a
+    count), ``indicator`` for a boolean (no unit and no derivative), ``piecewise_constant``
+    for a metric that counts control periods or picks a sample time, so that its derivative
+    with respect to the gains is zero almost everywhere (the sensitivity study shows a secant
+    for those)."""
+    return dataclasses.field(metadata={"unit": "" if indicator else unit,
+                                       "indicator": indicator,
+                                       "piecewise_constant": piecewise_constant})
+
+
 @pytree_dataclass
 class Metrics:
-    """SPEC §7 metrics of each scenario; every field has the batch shape (N,) (see module doc)."""
+    """SPEC §7 metrics of each scenario; every field has the batch shape (N,) (see module doc).
 
-    peak_force: jnp.ndarray
-    contacted: jnp.ndarray
-    onset_time: jnp.ndarray
-    transient_time: jnp.ndarray
-    settled: jnp.ndarray
-    mean_force: jnp.ndarray
-    std_force: jnp.ndarray
-    force_error: jnp.ndarray
-    sliding_time: jnp.ndarray
-    time_above_quasi_static: jnp.ndarray
-    impulse_above_quasi_static: jnp.ndarray
-    time_above_transient: jnp.ndarray
-    impulse_above_transient: jnp.ndarray
-    progress: jnp.ndarray
-    time_to_goal: jnp.ndarray
-    reached_goal: jnp.ndarray
-    lateral_deviation: jnp.ndarray
-    frozen_time: jnp.ndarray
-    secondary_collisions: jnp.ndarray
-    hull_contact_time: jnp.ndarray
-    peak_hull_force: jnp.ndarray
-    soft_time_above_quasi_static: jnp.ndarray
-    soft_out_of_band_time: jnp.ndarray
-    soft_frozen_time: jnp.ndarray
-    hull_impulse: jnp.ndarray
-    bystander_impulse: jnp.ndarray
-    soft_sliding_time: jnp.ndarray
-    soft_force_rms: jnp.ndarray
+    Each field's metadata (:func:`metric_field`) says its unit, whether it is a boolean
+    indicator, and whether it is piecewise constant in the gains; the tables below
+    (METRIC_UNITS, INDICATOR_METRICS, PIECEWISE_CONSTANT_METRICS) are read from it.
+    """
+
+    peak_force: jnp.ndarray = metric_field("N")
+    contacted: jnp.ndarray = metric_field(indicator=True)
+    onset_time: jnp.ndarray = metric_field("s", piecewise_constant=True)
+    transient_time: jnp.ndarray = metric_field("s", piecewise_constant=True)
+    settled: jnp.ndarray = metric_field(indicator=True)
+    mean_force: jnp.ndarray = metric_field("N")
+    std_force: jnp.ndarray = metric_field("N")
+    force_error: jnp.ndarray = metric_field("N")
+    sliding_time: jnp.ndarray = metric_field("s", piecewise_constant=True)
+    time_above_quasi_static: jnp.ndarray = metric_field("s", piecewise_constant=True)
+    impulse_above_quasi_static: jnp.ndarray = metric_field("N·s")
+    time_above_transient: jnp.ndarray = metric_field("s", piecewise_constant=True)
+    impulse_above_transient: jnp.ndarray = metric_field("N·s")
+    progress: jnp.ndarray = metric_field("m")
+    time_to_goal: jnp.ndarray = metric_field("s", piecewise_constant=True)
+    reached_goal: jnp.ndarray = metric_field(indicator=True)
+    lateral_deviation: jnp.ndarray = metric_field("m")
+    frozen_time: jnp.ndarray = metric_field("s", piecewise_constant=True)
+    secondary_collisions: jnp.ndarray = metric_field("-", piecewise_constant=True)
+    hull_contact_time: jnp.ndarray = metric_field("s", piecewise_constant=True)
+    peak_hull_force: jnp.ndarray = metric_field("N")
+    soft_time_above_quasi_static: jnp.ndarray = metric_field("s")
+    soft_out_of_band_time: jnp.ndarray = metric_field("s")
+    soft_frozen_time: jnp.ndarray = metric_field("s")
+    hull_impulse: jnp.ndarray = metric_field("N·s")
+    bystander_impulse: jnp.ndarray = metric_field("N·s")
+    soft_sliding_time: jnp.ndarray = metric_field("s")
+    soft_force_rms: jnp.ndarray = metric_field("N")
 
 
 METRIC_NAMES = tuple(f.name for f in dataclasses.fields(Metrics))
+#: Unit of each metric, from its field metadata.
+METRIC_UNITS = {f.name: f.metadata["unit"] for f in dataclasses.fields(Metrics)}
+#: The boolean indicators of Metrics (no derivative), in METRIC_NAMES order.
+INDICATOR_METRICS = tuple(f.name for f in dataclasses.fields(Metrics) if f.metadata["indicator"])
+#: Metrics that count samples or select a sample time: derivative 0 almost everywhere.
+PIECEWISE_CONSTANT_METRICS = tuple(f.name for f in dataclasses.fields(Metrics)
+                                   if f.metadata["piecewise_constant"])
 
 
 def init_metric_state(point, attractor, n_pedestrians: int) -> MetricState:
@@ -154,11 +195,12 @@ def init_metric_state(point, attractor, n_pedestrians: int) -> MetricState:
     return MetricState(
         peak=z, contacted=z, onset_time=z, run=z, run_sum=z, run_sumsq=z, settled=z,
         settle_time=z, phase=jnp.zeros(3, point.dtype), contact=jnp.zeros(3, point.dtype),
-        iso=jnp.zeros(4, point.dtype), frozen_time=z, arrived=z, arrival_time=z,
+        iso=jnp.zeros(len(ISO_INTEGRALS), point.dtype), frozen_time=z, arrived=z,
+        arrival_time=z,
         start=point, lateral=z, last_distance=jnp.linalg.norm(attractor - point),
         gap=jnp.full((n_pedestrians,), 1e3, point.dtype),
         episodes=jnp.zeros((n_pedestrians,), point.dtype), hull_time=z, hull_peak=z,
-        soft=jnp.zeros(len(SURROGATE_NAMES) + 1, point.dtype))
+        soft=jnp.zeros(len(SOFT_INTEGRALS), point.dtype))
 
 
 def update_metric_state(cfg: MetricConfig, m: MetricState, *, time, dt, force_limit,
@@ -190,11 +232,14 @@ def update_metric_state(cfg: MetricConfig, m: MetricState, *, time, dt, force_li
     phase = phase + jnp.where((m.settled > 0.5) & in_contact, sample, 0.0)
     settled = jnp.maximum(m.settled, settle_now.astype(f.dtype))
     contact = m.contact + jnp.where(after_onset & in_contact, sample, 0.0)
-    iso = m.iso + dt * jnp.stack([
-        jnp.sum(ped_forces > cfg.quasi_static_limit).astype(f.dtype),
-        jnp.sum(jnp.maximum(ped_forces - cfg.quasi_static_limit, 0.0)),
-        jnp.sum(ped_forces > cfg.transient_limit).astype(f.dtype),
-        jnp.sum(jnp.maximum(ped_forces - cfg.transient_limit, 0.0))])
+    iso_rates = {
+        "time_above_quasi_static": jnp.sum(ped_forces > cfg.quasi_static_limit).astype(f.dtype),
+        "impulse_above_quasi_static": jnp.sum(jnp.maximum(ped_forces - cfg.quasi_static_limit,
+                                                          0.0)),
+        "time_above_transient": jnp.sum(ped_forces > cfg.transient_limit).astype(f.dtype),
+        "impulse_above_transient": jnp.sum(jnp.maximum(ped_forces - cfg.transient_limit, 0.0)),
+    }
+    iso = m.iso + dt * jnp.stack([iso_rates[name] for name in ISO_INTEGRALS])
 
     distance = jnp.linalg.norm(attractor - point)
     arrive_now = (distance < cfg.goal_radius) & (m.arrived < 0.5)
@@ -212,14 +257,17 @@ def update_metric_state(cfg: MetricConfig, m: MetricState, *, time, dt, force_li
     bystanders = jnp.arange(ped_forces.shape[0]) >= 1
     touching_arc = jax.nn.sigmoid((f_arc - cfg.contact_force) / wf)
     sliding = touching_arc * jax.nn.sigmoid((cfg.band - error) / wf)
-    soft = m.soft + dt * jnp.stack([
-        jnp.sum(jax.nn.sigmoid((ped_forces - cfg.quasi_static_limit) / wf)),
-        touching_arc * jax.nn.sigmoid((error - cfg.band) / wf),
-        (1.0 - m.arrived) * jax.nn.sigmoid((cfg.frozen_speed - jnp.abs(speed)) / wv),
-        jnp.sum((1.0 - on_arc) * ped_forces),
-        jnp.sum(jnp.where(bystanders, ped_forces, 0.0)),
-        sliding,
-        sliding * (f_arc - force_limit) ** 2])
+    soft_rates = {
+        "soft_time_above_quasi_static": jnp.sum(
+            jax.nn.sigmoid((ped_forces - cfg.quasi_static_limit) / wf)),
+        "soft_out_of_band_time": touching_arc * jax.nn.sigmoid((error - cfg.band) / wf),
+        "soft_frozen_time": (1.0 - m.arrived)
+                            * jax.nn.sigmoid((cfg.frozen_speed - jnp.abs(speed)) / wv),
+        "hull_impulse": jnp.sum((1.0 - on_arc) * ped_forces),
+        "bystander_impulse": jnp.sum(jnp.where(bystanders, ped_forces, 0.0)),
+        "soft_sliding_time": sliding,
+        "soft_squared_force_error": sliding * (f_arc - force_limit) ** 2,
+    }
     return MetricState(
         peak=jnp.maximum(m.peak, f), contacted=contacted, onset_time=onset_time, run=run,
         run_sum=run_sum, run_sumsq=run_sumsq, settled=settled, settle_time=settle_time,
@@ -231,7 +279,8 @@ def update_metric_state(cfg: MetricConfig, m: MetricState, *, time, dt, force_li
         gap=jnp.where(touching, 0.0, m.gap + dt),
         episodes=m.episodes + new_episode.astype(f.dtype),
         hull_time=m.hull_time + dt * (hull_force > cfg.event_force).astype(f.dtype),
-        hull_peak=jnp.maximum(m.hull_peak, hull_force), soft=soft)
+        hull_peak=jnp.maximum(m.hull_peak, hull_force),
+        soft=m.soft + dt * jnp.stack([soft_rates[name] for name in SOFT_INTEGRALS]))
 
 
 def _moments(stats):
@@ -258,13 +307,12 @@ def finalize_metrics(m: MetricState, *, horizon, dt, force_limit, attractor) -> 
         mean_force=mean, std_force=std,
         force_error=jnp.where(stats[0] > 0, mean - force_limit, zero),
         sliding_time=stats[0] * dt,
-        time_above_quasi_static=m.iso[0], impulse_above_quasi_static=m.iso[1],
-        time_above_transient=m.iso[2], impulse_above_transient=m.iso[3],
         progress=start_distance - m.last_distance,
         time_to_goal=jnp.where(m.arrived > 0.5, m.arrival_time, horizon),
         reached_goal=m.arrived > 0.5, lateral_deviation=m.lateral, frozen_time=m.frozen_time,
         secondary_collisions=jnp.maximum(total - 1.0, 0.0), hull_contact_time=m.hull_time,
         peak_hull_force=m.hull_peak,
-        soft_force_rms=jnp.sqrt(jnp.maximum(m.soft[-1] / (m.soft[-2] + SLIDING_TIME_FLOOR),
-                                            RMS_FLOOR ** 2)),
-        **{name: m.soft[i] for i, name in enumerate(SURROGATE_NAMES)})
+        soft_force_rms=jnp.sqrt(jnp.maximum(
+            m.integral("soft_squared_force_error")
+            / (m.integral("soft_sliding_time") + SLIDING_TIME_FLOOR), RMS_FLOOR ** 2)),
+        **{name: m.integral(name) for name in ISO_INTEGRALS + SURROGATE_NAMES})
