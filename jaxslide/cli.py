@@ -67,22 +67,13 @@ def _estimator_weights(name, lstm_file, svr_prefix):
 
 
 def _summarise(metrics, scenarios) -> list[dict]:
+    """Mean of every metric per behaviour × pedestrian type (non-empty cells)."""
+    from jaxslide import grouping
     from jaxslide.metrics import METRIC_NAMES
-    from jaxslide.model.scenarios import BEHAVIOURS, PEDESTRIAN_TYPES
 
-    rows = []
-    behaviour = np.asarray(scenarios.behaviour)
-    ptype = np.asarray(scenarios.ped_type)[:, 0]
-    for b, bname in enumerate(BEHAVIOURS):
-        for t, tname in enumerate(PEDESTRIAN_TYPES):
-            sel = (behaviour == b) & (ptype == t)
-            if not sel.any():
-                continue
-            row = {"behaviour": bname, "pedestrian": tname, "count": int(sel.sum())}
-            for key in METRIC_NAMES:
-                row[key] = float(np.asarray(getattr(metrics, key))[sel].astype(float).mean())
-            rows.append(row)
-    return rows
+    cells = grouping.cross(grouping.by_behaviour(scenarios), grouping.by_pedestrian(scenarios))
+    return grouping.group_rows(cells, {k: np.asarray(getattr(metrics, k)).astype(float)
+                                       for k in METRIC_NAMES})
 
 
 def _simulate(args) -> int:

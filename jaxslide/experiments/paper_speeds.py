@@ -17,6 +17,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from jaxslide import grouping
 from jaxslide.control.sliding_ds import CONTROLLERS
 from jaxslide.metrics import METRIC_NAMES
 from jaxslide.model.scenarios import (BEHAVIOURS, PEDESTRIAN_BODY, PEDESTRIAN_TYPES, Scenarios,
@@ -92,27 +93,25 @@ def run_paper_speeds(repetitions: int = 5, seed: int = 0, controllers=CONTROLLER
             p = params.replace(controller=params.controller.replace(kind=name), estimator=weights)
             result = jax.device_get(simulate(p, scenarios, est_config))
             results[result_label(name, estimator)] = result
-            rows += _speed_rows(result.metrics, speeds, name, estimator)
+            rows += speed_rows(result.metrics, speeds, name, estimator)
     return rows, results
 
 
-def _speed_rows(m, speeds, name, estimator):
-    rows = []
-    for speed in PAPER_SPEEDS:
-        sel = np.isclose(speeds, speed)
-        row = {"controller": name, "estimator": estimator, "speed": speed,
-               "repetitions": int(sel.sum())}
-        for key in METRIC_NAMES:
-            values = np.asarray(getattr(m, key))[sel].astype(float)
-            row[key] = float(values.mean())
-            row[f"{key}_std"] = float(values.std())
+def speed_rows(m, speeds, controller: str, estimator: str) -> list[dict]:
+    """One row per paper speed: mean and ``*_std`` over the repetitions of every metric, and
+    Table II's ``std_force``. speeds: (N,) the design speed of each scenario [m/s]."""
+    by_speed = grouping.by_levels("speed", speeds, PAPER_SPEEDS)
+    rows = grouping.group_rows(by_speed, {k: np.asarray(getattr(m, k)).astype(float)
+                                          for k in METRIC_NAMES},
+                               std=True, count_key="repetitions")
+    for row in rows:
         # Table II reports the mean force and the spread of the force *during sliding*:
         # pool the per-run means and per-run stds (law of total variance).
+        sel = by_speed.mask(PAPER_SPEEDS.index(row["speed"]))
         means = np.asarray(m.mean_force)[sel].astype(float)
         stds = np.asarray(m.std_force)[sel].astype(float)
         row["std_force"] = float(np.sqrt(np.mean(stds**2) + means.var()))
-        rows.append(row)
-    return rows
+    return [{"controller": controller, "estimator": estimator, **row} for row in rows]
 
 
 def format_table(rows) -> str:
