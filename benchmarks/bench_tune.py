@@ -79,9 +79,9 @@ def _run(config, method, steps, seed, eval_every, population, out):
 def test_costs(config, gains: dict, count: int, seed: int, evaluate):
     """Per-scenario costs (N,) of ``gains`` on an independent scenario set: ``count``
     scenarios from a seed stream that neither the minibatches nor the held-out set use.
-    evaluate: the jitted eval-mode objective (:func:`jaxslide.tune.tuner.make_objective`)."""
+    evaluate: the jitted eval-mode objective (:func:`jaxslide.tune.objective.make_objective`)."""
     from jaxslide.tune import gains as gain_map
-    from jaxslide.tune.tuner import TEST_STREAM, scenario_stream
+    from jaxslide.tune.streams import TEST_STREAM, scenario_stream
 
     names = config.settings.gains
     base = config.run.params.controller.sliding.replace(**{n: gains[n] for n in names})
@@ -181,8 +181,8 @@ def main(argv=None):
 
     import jax
 
-    from jaxslide.tune.tuner import _eval_params, eval_sim, make_objective
-    evaluate = jax.jit(make_objective(config, _eval_params(config), eval_sim(config)))
+    from jaxslide.tune.objective import eval_sim, evaluation_params, make_objective
+    evaluate = jax.jit(make_objective(config, evaluation_params(config), eval_sim(config)))
     if args.rescore:
         earlier = json.loads(Path(args.rescore).read_text())
         if earlier["config"]["horizon"] != config.run.sim.horizon:

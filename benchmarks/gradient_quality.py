@@ -1,7 +1,7 @@
 """How well the tuner's gradient estimate points downhill, at chosen gains.
 
 For each point (M, λ_n, F_n, ξ_max) of the tuned gains: the per-scenario Jacobian J (N, G) of
-the training costs in forward mode (smooth mode, as :func:`jaxslide.tune.tuner.clipped_gradient`
+the training costs in forward mode (smooth mode, as :func:`jaxslide.tune.gradient.clipped_gradient`
 computes it) on ``--count`` scenarios, the quantiles of its row norms, and the central secant
 of the exact objective (the one the robot runs and the held-out set scores) over ±``--delta``
 in z on the same scenarios. Then, for the plain mean and for each clip quantile, the cosine
@@ -35,8 +35,10 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 from bench_sim import device_info, versions, write_json  # noqa: E402
 from jaxslide.tune import gains as gain_map  # noqa: E402
-from jaxslide.tune.tuner import (HELD_OUT_STREAM, _eval_params, _train_params,  # noqa: E402
-                                 eval_sim, load_tune_config, make_objective, scenario_stream)
+from jaxslide.tune.objective import (eval_sim, evaluation_params, make_objective,  # noqa: E402
+                                     training_params)
+from jaxslide.tune.streams import HELD_OUT_STREAM, scenario_stream  # noqa: E402
+from jaxslide.tune.tuner import load_tune_config  # noqa: E402
 
 #: The points of the README's table: the paper's gains, on the way, near the optimum.
 DEFAULT_POINTS = ("2,0.5,45,0.5", "0.6,0.5,22,0.9", "0.3,0.5,21,0.97")
@@ -64,8 +66,8 @@ def measure(config, point, count: int, batches: int, delta: float, quantiles,
     z = jnp.asarray(gain_map.to_unconstrained(base, names, margin=0.0))  # the point exactly
     scenarios = scenario_stream(config, stream, count)
     sim = eval_sim(config)
-    train = make_objective(config, _train_params(config), sim)
-    exact = jax.jit(lambda z, sc: make_objective(config, _eval_params(config), sim)(z, sc)[0])
+    train = make_objective(config, training_params(config), sim)
+    exact = jax.jit(lambda z, sc: make_objective(config, evaluation_params(config), sim)(z, sc)[0])
     smooth = jax.jit(lambda z, sc: train(z, sc)[0])
     values = {"objective_exact": float(exact(z, scenarios)),
               "objective_smooth": float(smooth(z, scenarios))}

@@ -143,6 +143,9 @@ def test_gradient_quality_clip_is_the_tuners_clipped_gradient():
     from jaxslide.control.sliding_ds import SlidingDSGains
     from jaxslide.tune import gains as gain_map
     from jaxslide.tune import tuner
+    from jaxslide.tune.gradient import clipped_gradient
+    from jaxslide.tune.objective import eval_sim, make_objective, training_params
+    from jaxslide.tune.streams import minibatch
 
     sys.path.insert(0, str(ROOT / "benchmarks"))
     from gradient_quality import clip_mean
@@ -150,11 +153,11 @@ def test_gradient_quality_clip_is_the_tuners_clipped_gradient():
     config = tuner.tune_config_from_dict({"simulation": {"horizon": 2.0},
                                           "scenarios": {"count": 8, "seed": 2},
                                           "tune": {"scenario_clip": 0.5}})
-    scenarios = tuner.minibatch(config, 0)
+    scenarios = minibatch(config, 0)
     z = jnp.asarray(gain_map.to_unconstrained(SlidingDSGains(), config.settings.gains))
-    params, sim = tuner._train_params(config), tuner.eval_sim(config)
-    _, g = jax.jit(tuner.clipped_gradient(config, params, sim))(z, scenarios)
-    f = tuner.make_objective(config, params, sim)
+    params, sim = training_params(config), eval_sim(config)
+    _, g = jax.jit(clipped_gradient(config, params, sim))(z, scenarios)
+    f = make_objective(config, params, sim)
     jac = np.asarray(jax.jit(jax.jacfwd(lambda z: f(z, scenarios)[1][0]))(z), float)
     norm = np.linalg.norm(jac, axis=1)
     assert np.any(norm > np.quantile(norm, 0.5) * (1 + 1e-6))  # the clip is active

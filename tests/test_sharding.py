@@ -135,9 +135,10 @@ def _worker() -> dict:
     # The tuner's gradient: forward-mode per-scenario Jacobian, quantile clip over the batch.
     from jaxslide.tune import gains as gain_map
     from jaxslide.tune import tuner
+    from jaxslide.tune.gradient import clipped_gradient
+    from jaxslide.tune.objective import eval_sim, training_params
     config = tuner.tune_config_from_dict({"simulation": {"horizon": HORIZON}})
-    clipped = jax.jit(tuner.clipped_gradient(config, tuner._train_params(config),
-                                             tuner.eval_sim(config)))
+    clipped = jax.jit(clipped_gradient(config, training_params(config), eval_sim(config)))
     z = jnp.asarray(gain_map.to_unconstrained(params.controller.sliding, config.settings.gains))
     v_split, c_split = clipped(z, ss)
     with jax.set_mesh(single):

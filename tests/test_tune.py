@@ -13,10 +13,15 @@ from jaxslide.cli import main
 from jaxslide.config import ConfigError
 from jaxslide.control.sliding_ds import GAIN_RANGES, SlidingDSGains
 from jaxslide.metrics import METRIC_NAMES, Metrics
+from jaxslide.simulate import simulate
 from jaxslide.tune import gains as gain_map
-from jaxslide.tune import tuner
-from jaxslide.tune.objective import (TERMS, Objective, ObjectiveWeights, aggregate,
-                                     objective_terms, scenario_costs)
+from jaxslide.tune import optimizers, streams, tuner
+from jaxslide.tune.gradient import clipped_gradient
+from jaxslide.tune.objective import (RENAMED_TERMS, TERMS, Objective, ObjectiveWeights,
+                                     aggregate, check_term_names, eval_sim, evaluation_params,
+                                     make_objective, objective_terms, scenario_costs,
+                                     training_params, training_sim)
+from jaxslide.tune.screen import screen_start
 
 #: Central differences in float64 against jax.grad of the objective (smooth mode).
 FD_RTOL = 2e-3
@@ -93,10 +98,10 @@ def test_objective_terms_by_hand_and_cvar():
     np.testing.assert_allclose(terms["impulse_above_limit"], [1.5, 0, 0, 0])
     np.testing.assert_allclose(terms["peak_force"], [1.0, 0.5, 0, 0])
     np.testing.assert_allclose(terms["force_tracking"][0], np.sqrt(25 + 1) / 20, rtol=1e-6)
-    np.testing.assert_allclose(terms["transient_time"], [0, 2.0, 0, 0])
+    np.testing.assert_allclose(terms["out_of_band_time"], [0, 2.0, 0, 0])
     np.testing.assert_allclose(terms["progress"], [0, 0.5, 1.0, 0])
     np.testing.assert_allclose(terms["frozen_time"], [0, 0, 3.0, 0])
-    np.testing.assert_allclose(terms["secondary_collisions"], [0, 0, 0, 1.0])
+    np.testing.assert_allclose(terms["hull_and_bystander_impulse"], [0, 0, 0, 1.0])
     only_progress = Objective(ObjectiveWeights(**{k: 0.0 for k in TERMS if k != "progress"}))
     costs = np.asarray(scenario_costs(only_progress, m, 4.0))
     np.testing.assert_allclose(costs, 5.0 * terms["progress"])
@@ -116,9 +121,9 @@ def test_objective_gradient_matches_central_differences():
         scenarios = jax.tree_util.tree_map(
             lambda x: jnp.asarray(x, jnp.float64) if jnp.issubdtype(x.dtype, jnp.floating) else x,
             head_on_scenarios([0.75, 1.0], approach_time=0.3))
-        params = tuner._train_params(config)
+        params = training_params(config)
         params = jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float64), params)
-        f = jax.jit(lambda z: tuner.make_objective(config, params, tuner.training_sim(config))(
+        f = jax.jit(lambda z: make_objective(config, params, training_sim(config))(
             z, scenarios)[0])
         z = jnp.asarray(gain_map.to_unconstrained(SlidingDSGains(), config.settings.gains))
         g = np.asarray(jax.grad(f)(z))
@@ -149,17 +154,17 @@ def test_clipped_gradient_against_reverse_mode_and_a_numpy_twin(risk):
         z = jnp.asarray(gain_map.to_unconstrained(SlidingDSGains(), gain_map.DEFAULT_TUNED))
         unclipped = tuner.tune_config_from_dict({**table, "tune": {"scenario_clip": 1.0}})
         params = jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float64),
-                                        tuner._train_params(unclipped))
-        sim = tuner.eval_sim(unclipped)
-        value, g = jax.jit(tuner.clipped_gradient(unclipped, params, sim))(z, scenarios)
-        f = tuner.make_objective(unclipped, params, tuner.training_sim(unclipped))
+                                        training_params(unclipped))
+        sim = eval_sim(unclipped)
+        value, g = jax.jit(clipped_gradient(unclipped, params, sim))(z, scenarios)
+        f = make_objective(unclipped, params, training_sim(unclipped))
         ref_value, ref = jax.value_and_grad(lambda z: f(z, scenarios)[0])(z)
         np.testing.assert_allclose(float(value), float(ref_value), rtol=1e-9)
         np.testing.assert_allclose(np.asarray(g), np.asarray(ref), rtol=FD_RTOL, atol=1e-9)
 
         quantile = 0.5
         clipped = tuner.tune_config_from_dict({**table, "tune": {"scenario_clip": quantile}})
-        _, g = jax.jit(tuner.clipped_gradient(clipped, params, sim))(z, scenarios)
+        _, g = jax.jit(clipped_gradient(clipped, params, sim))(z, scenarios)
         costs = jax.jit(lambda z: f(z, scenarios)[1][0])
         jac = np.stack([(np.asarray(costs(z + e)) - np.asarray(costs(z - e))) / (2 * FD_STEP)
                         for e in FD_STEP * np.eye(z.shape[0])], axis=1)  # (N, G)
@@ -181,14 +186,14 @@ def test_force_tracking_is_continuous_where_zero_force_enters_the_band():
     band, so separations count as settled); the soft RMS that the objective uses does not."""
     config = tuner.tune_config_from_dict({"simulation": {"horizon": 4.0},
                                           "scenarios": {"count": 48, "seed": 3}})
-    scenarios = tuner.held_out(config)
-    params = tuner._eval_params(config)
+    scenarios = streams.held_out(config)
+    params = evaluation_params(config)
 
     @jax.jit
     def metrics(force_limit):
         sliding = params.controller.sliding.replace(force_limit=force_limit)
         p = params.replace(controller=params.controller.replace(sliding=sliding))
-        return tuner.simulate(p, scenarios, tuner.eval_sim(config)).metrics
+        return simulate(p, scenarios, eval_sim(config)).metrics
 
     below, above = metrics(jnp.float32(19.99)), metrics(jnp.float32(20.01))
     old = lambda m: np.mean(np.sqrt(np.asarray(m.force_error) ** 2
@@ -222,21 +227,33 @@ def test_tune_stops_once_converged(tmp_path):
 def test_screen_start_picks_the_best_candidate():
     config = tuner.tune_config_from_dict({**TINY, "tune": {**TINY["tune"], "screen": 3}})
     z0 = jnp.asarray(gain_map.to_unconstrained(SlidingDSGains(), config.settings.gains))
-    f = tuner.make_objective(config, tuner._train_params(config), tuner.training_sim(config))
+    f = make_objective(config, training_params(config), training_sim(config))
     population_value = jax.jit(jax.vmap(lambda z, sc: f(z, sc)[0], (0, None)))
-    z, candidates, values = tuner.screen_start(config, z0, population_value)
+    z, candidates, values = screen_start(config, z0, population_value)
     assert candidates.shape == (4, 4) and values.shape == (4,)
     np.testing.assert_array_equal(np.asarray(candidates[0]), np.asarray(z0))
     np.testing.assert_array_equal(np.asarray(z), np.asarray(candidates[np.argmin(values)]))
-    batch = tuner.screening_batch(config)
+    batch = streams.screening_batch(config)
     for c, v in zip(candidates, values):  # each value is the objective of its candidate
         np.testing.assert_allclose(float(f(c, batch)[0]), v, rtol=1e-5)
     u = np.asarray(gain_map.unit(candidates[1:]))
     assert np.all((u > 0) & (u < 1)) and len({tuple(r) for r in np.round(u, 6)}) == 3
 
 
-def test_tune_runs_writes_outputs_and_resumes(tmp_path, monkeypatch):
-    config = tuner.tune_config_from_dict({**TINY, "tune": {**TINY["tune"], "screen": 2}})
+def _curves_without_timing(path):
+    return [{k: v for k, v in c.items() if k != "seconds"}
+            for c in json.loads((path / "curves.json").read_text())]
+
+
+@pytest.mark.parametrize("method", ["adam", "cmaes"])
+def test_tune_runs_writes_outputs_and_resumes_bit_for_bit(tmp_path, monkeypatch, method):
+    """A run of 3 steps equals one killed after its second checkpoint (step 2) and resumed
+    to 3: the same gains and the same curves, number for number, for both optimisers (the
+    checkpoint holds the whole optimiser state: Adam's moments, CMA-ES's distribution)."""
+    population = 4
+    config = tuner.tune_config_from_dict({**TINY, "tune": {**TINY["tune"], "screen": 2,
+                                                          "method": method,
+                                                          "population": population}})
     straight = tmp_path / "straight"
     report = tuner.tune(config, straight, progress=False, log=lambda *_: None)
     for name in ("gains.json", "report.json", "curves.json", "curves.png", "config.json",
@@ -246,11 +263,12 @@ def test_tune_runs_writes_outputs_and_resumes(tmp_path, monkeypatch):
     assert set(gains) == set(GAIN_RANGES)
     for n, v in gains.items():
         assert GAIN_RANGES[n][0] <= v <= GAIN_RANGES[n][1]
-    assert any(gains[n] != getattr(SlidingDSGains(), n) for n in config.settings.gains)
     curves = json.loads((straight / "curves.json").read_text())
-    assert [c["rollouts"] for c in curves] == [0, 18, 24, 30, 36]  # screening: 3 × 6
-    assert curves[1]["screened"] and report["rollouts"] == 36
+    per_step = 6 * (population if method == "cmaes" else 1)
+    assert [c["rollouts"] for c in curves] == [0, 18] + [18 + k * per_step for k in (1, 2, 3)]
+    assert curves[1]["screened"] and report["rollouts"] == 18 + 3 * per_step
     assert all(c["held_out_objective"] is not None for c in curves)
+    assert len({tuple(c["z"]) for c in curves[1:]}) == 4  # every step moved the gains
     assert report["before"]["per_speed"] and report["after"]["per_pedestrian"]
     assert set(report["after"]["terms"]) == set(TERMS)
 
@@ -268,19 +286,42 @@ def test_tune_runs_writes_outputs_and_resumes(tmp_path, monkeypatch):
     with pytest.raises(KeyboardInterrupt):
         tuner.tune(config, interrupted, progress=False, log=lambda *_: None)
     monkeypatch.setattr(tuner, "save_checkpoint", real_save)
+    assert not (interrupted / "curves.json").exists()  # it died before step 3
     tuner.tune(config, interrupted, resume=True, progress=False, log=lambda *_: None)
     assert json.loads((interrupted / "gains.json").read_text()) == gains
+    assert _curves_without_timing(interrupted) == _curves_without_timing(straight)
 
 
-def test_cmaes_baseline_runs_on_the_same_objective(tmp_path):
-    config = tuner.tune_config_from_dict(
-        {**TINY, "tune": {**TINY["tune"], "method": "cmaes", "population": 4, "steps": 2}})
-    report = tuner.tune(config, tmp_path, progress=False, log=lambda *_: None)
-    assert report["rollouts"] == 2 * 4 * 6
-    curves = json.loads((tmp_path / "curves.json").read_text())
-    assert [c["rollouts"] for c in curves] == [0, 24, 48]
-    for n, v in report["gains_after"].items():
-        assert GAIN_RANGES[n][0] <= v <= GAIN_RANGES[n][1]
+@pytest.mark.parametrize("jit", [False, True])
+def test_cmaes_step_is_pure_and_its_state_a_pytree(jit):
+    """The same state and batch give the same generation (jitted or not); the state's
+    leaves are arrays (what the checkpoint stores, no pickle), and the steps move the mean
+    downhill and count the generations."""
+    def population_value(z, scale):  # a quadratic bowl at z = 1: no simulation
+        return scale * jnp.sum((z - 1.0) ** 2, axis=-1)
+
+    opt = optimizers.cmaes(population_value, dimension=3, population=6, sigma=0.5, seed=4)
+    step = jax.jit(opt.step) if jit else opt.step
+    state = opt.init(jnp.zeros(3))
+    assert all(isinstance(x, jax.Array) for x in jax.tree_util.tree_leaves(state))
+    a, va = step(state, 1.0)
+    b, vb = step(state, 1.0)
+    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    assert float(va) == float(vb) and int(a.es.generation_counter) == 1
+    assert not np.array_equal(np.asarray(a.z), np.zeros(3))
+    for _ in range(30):
+        a, _ = step(a, 1.0)
+    assert float(population_value(a.z, 1.0)) < 0.1 * float(population_value(jnp.zeros(3), 1.0))
+
+
+def test_renamed_objective_terms_get_an_error_naming_the_new_key():
+    assert set(RENAMED_TERMS.values()) <= set(TERMS)
+    assert not set(RENAMED_TERMS) & set(TERMS)
+    for old, new in RENAMED_TERMS.items():
+        with pytest.raises(ConfigError, match=f"objective.weights.{old} was renamed.*{new}"):
+            check_term_names({old: 1.0, "progress": 5.0})
+    check_term_names({name: 1.0 for name in TERMS})  # the current names pass
 
 
 def test_tune_config_errors():

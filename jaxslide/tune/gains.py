@@ -47,6 +47,10 @@ BOUND_MARGIN = 1e-3
 FORCE_MARGIN = 5.0
 #: Gains on a logarithmic scale between their bounds (both > 0).
 LOG_SCALED = ("virtual_mass",)
+#: Units of the sliding-DS gains (SPEC §4), for tables and plots.
+GAIN_UNITS = {"virtual_mass": "kg", "tangential_damping": "kg/s", "normal_damping": "kg/s",
+              "force_limit": "N", "activation_force": "N", "max_contact_speed": "m/s",
+              "release_force": "N"}
 
 
 def check_tuned(names) -> tuple[str, ...]:

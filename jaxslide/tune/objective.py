@@ -5,22 +5,23 @@ respect to the gains is informative (the counted metrics — time above a limit,
 time, time frozen, collision episodes — are piecewise constant in the gains, so their smooth
 surrogates of :mod:`jaxslide.metrics` stand in for them):
 
-=========================  ===============================================  ======  =======
-term                       per scenario                                     weight  at M0
-=========================  ===============================================  ======  =======
-``time_above_limit``       soft time above the ISO/TS 15066 quasi-static    2.0     0.136
-                           limit (130 N), Σ over pedestrians [s] / 1 s
-``impulse_above_limit``    impulse above the quasi-static + above the       1.0     2.94
-                           transient limit (260 N) [N·s] / 10 N·s
-``peak_force``             peak bumper force / 260 N (the transient limit)  0.5     1.55
-``force_tracking``         RMS of f - F_n over the (soft) sliding phase     0.5     0.834
-                           (``soft_force_rms``) / 20 N, in band units
-``transient_time``         soft time in contact outside F_n ± 20 N / 1 s    0.5     3.76
-``progress``               1 - progress / start distance to the attractor   5.0     0.140
-``frozen_time``            soft time slower than 0.05 m/s before arrival    0.5     1.16
-                           [s] / 1 s
-``secondary_collisions``   (hull impulse + bystander impulse) / 10 N·s      1.0     1.27
-=========================  ===============================================  ======  =======
+==============================  ===============================================  ======  =======
+term                            per scenario                                     weight  at M0
+==============================  ===============================================  ======  =======
+``time_above_limit``            soft time above the ISO/TS 15066 quasi-static    2.0     0.136
+                                limit (130 N), Σ over pedestrians [s] / 1 s
+``impulse_above_limit``         impulse above the quasi-static + above the       1.0     2.94
+                                transient limit (260 N) [N·s] / 10 N·s
+``peak_force``                  peak bumper force / 260 N (the transient limit)  0.5     1.55
+``force_tracking``              RMS of f - F_n over the (soft) sliding phase     0.5     0.834
+                                (``soft_force_rms``) / 20 N, in band units
+``out_of_band_time``            soft time in contact outside F_n ± 20 N / 1 s    0.5     3.76
+                                (``soft_out_of_band_time``)
+``progress``                    1 - progress / start distance to the attractor   5.0     0.140
+``frozen_time``                 soft time slower than 0.05 m/s before arrival    0.5     1.16
+                                [s] / 1 s
+``hull_and_bystander_impulse``  (hull impulse + bystander impulse) / 10 N·s      1.0     1.27
+==============================  ===============================================  ======  =======
 
 "at M0": the term's mean at the paper's gains on the held-out set of ``configs/tune.toml``
 (2,048 scenarios, 10 s, exact mode). The weights bring every weighted term to 0.3–3 there, with
@@ -29,20 +30,37 @@ largest; progress is weighted up so that a controller that freezes cannot look s
 the batch the costs are combined by their ``mean`` or, with ``risk = "cvar"``, by the
 conditional value at risk: the mean of the worst ``cvar_fraction`` of the scenarios (tail
 risk: the collisions that hurt).
+
+:func:`make_objective` is the objective as a function of the unconstrained gains z
+(:mod:`jaxslide.tune.gains`) on a batch of scenarios, in the controller mode of training
+(:func:`training_params`, ``smooth``) or of evaluation (:func:`evaluation_params`).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+from typing import TYPE_CHECKING
 
 import jax.numpy as jnp
 
 from jaxslide.metrics import Metrics
 from jaxslide.model.params import ISO_LOWER_LEG_TRANSIENT_LIMIT
+from jaxslide.simulate import SimConfig, SimParams, simulate
+from jaxslide.tune import gains as gain_map
+from jaxslide.validate import ConfigError
+
+if TYPE_CHECKING:
+    from jaxslide.tune.tuner import TuneConfig
 
 TERMS = ("time_above_limit", "impulse_above_limit", "peak_force", "force_tracking",
-         "transient_time", "progress", "frozen_time", "secondary_collisions")
+         "out_of_band_time", "progress", "frozen_time", "hull_and_bystander_impulse")
+#: Terms renamed: the old name (in older configs' ``[objective.weights]``) → the new one.
+#: ``transient_time`` was the soft time out of the F_n band, transient and later excursions
+#: alike (not the transient time metric); ``secondary_collisions`` was the impulse on the
+#: hull and on bystanders (not the count of secondary contact episodes).
+RENAMED_TERMS = {"transient_time": "out_of_band_time",
+                 "secondary_collisions": "hull_and_bystander_impulse"}
 RISKS = ("mean", "cvar")
 #: Normalising scales of the terms (see the module docstring).
 IMPULSE_SCALE = 10.0  # [N·s]
@@ -59,10 +77,10 @@ class ObjectiveWeights:
     impulse_above_limit: float = 1.0
     peak_force: float = 0.5
     force_tracking: float = 0.5
-    transient_time: float = 0.5
+    out_of_band_time: float = 0.5
     progress: float = 5.0
     frozen_time: float = 0.5
-    secondary_collisions: float = 1.0
+    hull_and_bystander_impulse: float = 1.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -80,6 +98,15 @@ class Objective:
             raise ValueError(f"objective.cvar_fraction = {self.cvar_fraction} is outside (0, 1]")
 
 
+def check_term_names(table: dict, section: str = "objective.weights") -> None:
+    """Raise ConfigError for a renamed term in a ``[objective.weights]`` table, naming the
+    new key (:data:`RENAMED_TERMS`); other unknown keys are left to the config check."""
+    for old, new in RENAMED_TERMS.items():
+        if old in table:
+            raise ConfigError(f"{section}.{old} was renamed: use {section}.{new} (the same "
+                              f"term under its exact name)")
+
+
 def objective_terms(metrics: Metrics, start_distance) -> dict[str, jnp.ndarray]:
     """The unweighted terms, each of shape (N,).
 
@@ -92,10 +119,11 @@ def objective_terms(metrics: Metrics, start_distance) -> dict[str, jnp.ndarray]:
         "peak_force": metrics.peak_force / ISO_LOWER_LEG_TRANSIENT_LIMIT,
         "force_tracking": jnp.sqrt(metrics.soft_force_rms ** 2 + TRACKING_EPS ** 2)
                           / TRACKING_BAND,
-        "transient_time": metrics.soft_out_of_band_time / TIME_SCALE,
+        "out_of_band_time": metrics.soft_out_of_band_time / TIME_SCALE,
         "progress": 1.0 - metrics.progress / start_distance,
         "frozen_time": metrics.soft_frozen_time / TIME_SCALE,
-        "secondary_collisions": (metrics.hull_impulse + metrics.bystander_impulse) / IMPULSE_SCALE,
+        "hull_and_bystander_impulse": (metrics.hull_impulse + metrics.bystander_impulse)
+                                      / IMPULSE_SCALE,
     }
 
 
@@ -120,3 +148,51 @@ def start_distance(scenarios, lookahead: float) -> jnp.ndarray:
     pose = scenarios.robot_pose
     point = pose[:, :2] + lookahead * jnp.stack([jnp.cos(pose[:, 2]), jnp.sin(pose[:, 2])], -1)
     return jnp.linalg.norm(scenarios.attractor - point, axis=-1)
+
+
+# ---------------------------------------------------------------------------------------
+# The objective as a function of the unconstrained gains
+
+
+def training_params(config: TuneConfig) -> SimParams:
+    """The config's SimParams in the controller's ``smooth`` mode: what the optimisers
+    score and differentiate."""
+    ctrl = config.run.params.controller
+    return config.run.params.replace(controller=ctrl.replace(mode="smooth"))
+
+
+def evaluation_params(config: TuneConfig) -> SimParams:
+    """The config's SimParams in ``tune.eval_mode`` (default ``exact``: the switches the
+    robot runs): what the held-out set is scored in."""
+    ctrl = config.run.params.controller
+    return config.run.params.replace(controller=ctrl.replace(mode=config.settings.eval_mode))
+
+
+def training_sim(config: TuneConfig) -> SimConfig:
+    """The config's SimConfig for training: rematerialised control periods, no recording."""
+    return dataclasses.replace(config.run.sim, remat=True, record=False)
+
+
+def eval_sim(config: TuneConfig) -> SimConfig:
+    """The config's SimConfig for scoring: no remat (no gradient), no recording."""
+    return dataclasses.replace(config.run.sim, remat=False, record=False)
+
+
+def with_gains(params: SimParams, z, names) -> SimParams:
+    """``params`` with the tuned gains ``names`` set from the unconstrained z (G,)."""
+    sliding = gain_map.from_unconstrained(z, params.controller.sliding, names)
+    return params.replace(controller=params.controller.replace(sliding=sliding))
+
+
+def make_objective(config: TuneConfig, params: SimParams, sim: SimConfig):
+    """f(z, scenarios) -> (objective, (per-scenario costs (N,), metrics)), jittable: the
+    config's objective of the gains z (G,) of ``tune.gains`` on ``scenarios``."""
+    names = config.settings.gains
+    lookahead = params.planner.lookahead
+
+    def f(z, scenarios):
+        m = simulate(with_gains(params, z, names), scenarios, sim).metrics
+        costs = scenario_costs(config.objective, m, start_distance(scenarios, lookahead))
+        return aggregate(config.objective, costs), (costs, m)
+
+    return f

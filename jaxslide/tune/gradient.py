@@ -1,0 +1,83 @@
+"""The training gradient of the objective with respect to the unconstrained gains z.
+
+:func:`clipped_gradient` (``scenario_clip`` < 1, the default): each scenario's gradient in
+forward mode (one tangent per tuned gain: memory does not grow with the horizon), clipped to
+a quantile of the batch's gradient norms before averaging; with ``scenario_clip = 1``,
+:func:`training_gradient` is the plain ``value_and_grad`` of the objective with each control
+period rematerialised (``jax.checkpoint``: memory ∝ horizon × carry).
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import jax
+import jax.numpy as jnp
+
+from jaxslide.simulate import SimConfig, SimParams
+from jaxslide.tune.objective import (aggregate, eval_sim, make_objective, training_params,
+                                     training_sim)
+
+if TYPE_CHECKING:
+    from jaxslide.tune.tuner import TuneConfig
+
+
+def clipped_gradient(config: TuneConfig, params: SimParams, sim: SimConfig):
+    """g(z, scenarios) -> (objective, gradient): the objective's gradient with each
+    scenario's share clipped, jittable.
+
+    Through 10 s of contact the per-scenario gradients are heavy-tailed, and the few largest
+    (chaotic contact sequences, whose gradient describes the objective only over a tiny
+    neighbourhood) set the sign of the batch mean. Measured on ``configs/tune.toml``
+    (1,024 scenarios; cosine of four 256-scenario batch gradients with the central secant of
+    the exact objective over ±0.05 in z, on the same scenarios;
+    ``benchmarks/gradient_quality.py``):
+
+    =======================  =====================  ==========  ==========  =========
+    M, λ_n, F_n, ξ_max       norm median/90 %/max   plain mean  clip 90 %   clip 50 %
+    =======================  =====================  ==========  ==========  =========
+    2, 0.5, 45, 0.5 (paper)  0.58 / 3.9 / 7.1e4     −0.68–0.81  0.89–0.97   0.79–0.83
+    0.6, 0.5, 22, 0.9        1.0 / 5.1 / 2.6e3      −0.04–0.99  0.80–0.91   0.90–0.92
+    0.3, 0.5, 21, 0.97       0.79 / 1,200 / 2.0e12  −0.97–0.45  −0.99–0.90  0.66–0.76
+    =======================  =====================  ==========  ==========  =========
+
+    Near the optimum (the last row: a light, fast law) more than a tenth of the scenarios are
+    chaotic (norms up to 1e12, and not reproducible: they change with the compilation's
+    rounding), so a 90 % clip lets them through; clipped at the median
+    (``scenario_clip = 0.5``, the default) every batch pointed downhill at all three points.
+
+    So: the per-scenario Jacobian J (N, G) of the costs in forward mode (one tangent per tuned
+    gain), the scenario weights w = ∂ aggregate / ∂ costs (1/N for the mean; CVaR: the worst
+    scenarios), contributions c_i = N w_i J_i, each clipped to norm ≤ the ``scenario_clip``
+    quantile of the non-zero ‖c_i‖, and their mean.
+    """
+    objective = make_objective(config, params, sim)
+    quantile = config.settings.scenario_clip
+
+    def costs(z, scenarios):
+        return objective(z, scenarios)[1][0]
+
+    def g(z, scenarios):
+        basis = jnp.eye(z.shape[0], dtype=z.dtype)
+        c, jac = jax.vmap(lambda v: jax.jvp(lambda z: costs(z, scenarios), (z,), (v,)),
+                          out_axes=(None, 1))(basis)
+        value, weights = jax.value_and_grad(lambda c: aggregate(config.objective, c))(c)
+        share = c.shape[0] * weights[:, None] * jac
+        norm = jnp.linalg.norm(share, axis=1)
+        active = weights > 0
+        limit = jnp.nanquantile(jnp.where(active, norm, jnp.nan), quantile)
+        scale = jnp.where(norm > limit, limit / jnp.maximum(norm, 1e-30), 1.0)
+        return value, jnp.mean(share * scale[:, None], axis=0)
+
+    return g
+
+
+def training_gradient(config: TuneConfig):
+    """Jitted g(z, scenarios) -> (training objective, gradient) of ``config``: the clipped
+    forward-mode gradient if ``tune.scenario_clip`` < 1 (forward mode keeps no residuals, so
+    it runs without remat), else the plain reverse-mode gradient (with remat)."""
+    params = training_params(config)
+    if config.settings.scenario_clip < 1.0:
+        return jax.jit(clipped_gradient(config, params, eval_sim(config)))
+    objective = make_objective(config, params, training_sim(config))
+    return jax.jit(jax.value_and_grad(lambda z, sc: objective(z, sc)[0]))
