@@ -17,8 +17,11 @@ from pathlib import Path
 
 import numpy as np
 
+from jaxslide.control.sliding_ds import CONTROLLERS, GAIN_RANGES
+from jaxslide.control.smooth import MODES, SMOOTH
 from jaxslide.estimation.estimators import ESTIMATORS
-from jaxslide.control.sliding_ds import CONTROLLERS
+from jaxslide.tune.sensitivity import (DEFAULT_FD_SAMPLES, DEFAULT_GAINS, DEFAULT_HORIZON,
+                                       PRECISIONS, SECANT_FRACTION)
 
 
 def _experiment_paper_speeds(args) -> int:
@@ -221,6 +224,94 @@ def _add_tune_parser(sub):
     tu.set_defaults(func=_tune)
 
 
+def _sensitivity(args) -> int:
+    import dataclasses
+    import time
+
+    from jaxslide.config import load_run_config
+    from jaxslide.model.scenarios import generate_scenarios
+    from jaxslide.tune import sensitivity as sens
+
+    gains = sens.check_gains(args.gains)
+    if args.fd_samples < 0:
+        raise ValueError(f"--fd-samples = {args.fd_samples} must be at least 0")
+    if not 0.0 <= args.secant_fraction <= 0.5:
+        raise ValueError(f"--secant-fraction = {args.secant_fraction} is outside [0, 0.5]")
+    run = load_run_config(args.config)
+    scenario_config = run.scenarios
+    if args.count is not None:
+        scenario_config = dataclasses.replace(scenario_config, count=args.count)
+    sim = dataclasses.replace(run.sim, horizon=args.horizon, record=False, remat=False)
+    params = run.params.replace(controller=run.params.controller.replace(mode=args.mode))
+    if params.controller.kind != "sliding_ds":
+        print(f"note: controller kind {params.controller.kind!r} does not use every sliding "
+              "gain; their derivatives are 0")
+    scenarios = generate_scenarios(scenario_config)
+    t0 = time.perf_counter()
+    report = sens.run_study(params, scenarios, sim, gains, fd_samples=args.fd_samples,
+                       secant_fraction=args.secant_fraction,
+                       angle_range=scenario_config.impact_angle_range,
+                       per_scenario=args.per_scenario, precision=args.precision)
+    report["config"]["config_file"] = str(args.config)
+    report["config"]["seed"] = scenario_config.seed
+    report["timing"]["total_s"] = time.perf_counter() - t0
+    print(f"sensitivity of {len(report['metrics'])} metrics to {len(gains)} gains: "
+          f"{scenarios.size} scenarios, {sim.horizon} s, {params.controller.kind} "
+          f"({args.mode}, temperature {float(params.controller.temperature):g}, "
+          f"{args.precision}); "
+          f"forward-mode Jacobian {report['timing']['jacobian_s']:.2f} s "
+          f"(one forward pass {report['timing']['forward_s']:.2f} s)")
+    print(sens.format_table(report))
+    fd = report.get("finite_differences")
+    if fd:
+        print(f"FD: central differences, relative step {fd['step']:g}, float64, on "
+              f"{len(fd['indices'])} scenarios; 'ok' = fraction within relative error "
+              f"{fd['tolerance']:g}, 'med' = median relative error")
+    piecewise = [m for m in sens.KEY_METRICS if m in report["piecewise_constant_metrics"]]
+    if piecewise:
+        print(f"{', '.join(piecewise)}: piecewise constant in the gains (derivative 0); "
+              "plots show the secant")
+    for path in sens.write_study(report, args.out, plots=not args.no_plots):
+        print(f"wrote {path}")
+    return 0
+
+
+def _add_sensitivity_parser(sub):
+    p = sub.add_parser(
+        "sensitivity", help="per-scenario derivatives of every metric with respect to the gains",
+        description="Forward-mode derivatives (and elasticities) of each SPEC §7 metric with "
+                    "respect to the sliding-DS gains, per scenario, aggregated by speed, "
+                    "impact angle, pedestrian type and behaviour, checked against central "
+                    "finite differences (float64, smooth and exact modes) on a sample. "
+                    "Writes DIR/sensitivity.json, DIR/heatmap_<metric>.png and DIR/bars.png.")
+    p.add_argument("--config", default="configs/default.toml",
+                   help="run config (default configs/default.toml)")
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--count", type=int, help="number of scenarios (default: the config's)")
+    p.add_argument("--gains", nargs="+", default=list(DEFAULT_GAINS), metavar="GAIN",
+                   help=f"sliding gains to differentiate by (default {' '.join(DEFAULT_GAINS)};"
+                        f" any of {', '.join(GAIN_RANGES)})")
+    p.add_argument("--fd-samples", type=int, default=DEFAULT_FD_SAMPLES,
+                   help=f"scenarios checked against finite differences (default "
+                        f"{DEFAULT_FD_SAMPLES}; 0: no check)")
+    p.add_argument("--horizon", type=float, default=DEFAULT_HORIZON,
+                   help=f"simulated time [s] (default {DEFAULT_HORIZON:g}; replaces the "
+                        "config's)")
+    p.add_argument("--mode", choices=MODES, default=SMOOTH,
+                   help="controller mode of the study (default smooth; replaces the "
+                        "config's). The finite-difference check runs both modes")
+    p.add_argument("--secant-fraction", type=float, default=SECANT_FRACTION,
+                   help=f"secant step as a fraction of each gain's range (default "
+                        f"{SECANT_FRACTION:g}; 0: no secant)")
+    p.add_argument("--precision", choices=PRECISIONS, default=PRECISIONS[0],
+                   help="float precision (default float64: float32 derivatives of contact "
+                        "runs are off by more than 1 %% in many scenarios)")
+    p.add_argument("--per-scenario", action="store_true",
+                   help="also write the per-scenario metrics, Jacobians and elasticities")
+    p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    p.set_defaults(func=_sensitivity)
+
+
 def _add_estimator_parser(sub):
     est = sub.add_parser("estimator", help="the learned contact estimator (SPEC §8)")
     est_sub = est.add_subparsers(dest="estimator_command", required=True)
@@ -325,8 +416,7 @@ def build_parser() -> argparse.ArgumentParser:
     sim.set_defaults(func=_simulate)
     _add_estimator_parser(sub)
     _add_tune_parser(sub)
-    from jaxslide.tune.sensitivity import add_sensitivity_parser
-    add_sensitivity_parser(sub)
+    _add_sensitivity_parser(sub)
     return parser
 
 

@@ -1,7 +1,6 @@
 """Gain sensitivities: forward mode against reverse mode and finite differences, elasticities,
 aggregation by condition, and the ``jaxslide sensitivity`` command."""
 
-import argparse
 import json
 
 import jax
@@ -10,7 +9,10 @@ import numpy as np
 import pytest
 
 from conftest import head_on_scenarios
+from jaxslide import grouping
+from jaxslide.cli import build_parser, main
 from jaxslide.control.sliding_ds import ControllerParams
+from jaxslide.metrics import INDICATOR_METRICS, PIECEWISE_CONSTANT_METRICS
 from jaxslide.model.scenarios import ScenarioConfig, generate_scenarios
 from jaxslide.simulate import SimConfig, SimParams, simulate
 from jaxslide.tune import sensitivity as sens
@@ -36,7 +38,7 @@ def _smooth():
 def test_forward_mode_jacobian_equals_reverse_mode():
     cfg = CONFIG
     with jax.enable_x64(True):
-        sc, params = _static_head_on(), sens._as_float64(_smooth())
+        sc, params = _static_head_on(), sens.as_float64(_smooth())
         fwd = sens.sensitivities(params, sc, cfg, GAINS)
         x0 = jnp.asarray([float(getattr(params.controller.sliding, g)) for g in GAINS])
 
@@ -60,7 +62,7 @@ def test_forward_mode_jacobian_equals_reverse_mode():
 def test_forward_mode_matches_central_differences_in_smooth_mode():
     cfg = CONFIG
     with jax.enable_x64(True):
-        sc, params = _static_head_on(), sens._as_float64(_smooth())
+        sc, params = _static_head_on(), sens.as_float64(_smooth())
         ad = np.asarray(sens.sensitivities(params, sc, cfg, GAINS).jacobian)
         fd = sens.finite_differences(params, sc, cfg, GAINS)
         report = sens.check_against_finite_differences(params, sc, cfg, GAINS, samples=2,
@@ -86,10 +88,10 @@ def test_sensitivities_in_float32_have_the_documented_shapes():
     n, k, g = 1, len(sens.SENSITIVITY_METRICS), 2
     assert s.metrics.shape == (n, k) and s.jacobian.shape == (n, k, g)
     assert s.elasticity.shape == (n, k, g) and s.metrics.dtype == jnp.float32
-    assert not set(sens.INDICATOR_METRICS) & set(s.metric_names)
+    assert not set(INDICATOR_METRICS) & set(s.metric_names)
     assert np.all(np.isfinite(np.asarray(s.jacobian)))
     # Piecewise-constant metrics have a zero derivative by construction.
-    for name in sens.PIECEWISE_CONSTANT_METRICS:
+    for name in PIECEWISE_CONSTANT_METRICS:
         assert np.all(np.asarray(s.jacobian)[:, s.metric_names.index(name)] == 0.0), name
 
 
@@ -119,29 +121,46 @@ def test_elasticity_is_jacobian_times_gain_over_metric():
 
 def test_aggregation_bins_cover_every_scenario_once():
     sc = generate_scenarios(ScenarioConfig(count=40, seed=3))
-    bins = sens.condition_bins(sc, angle_range=(-1.0, 1.0))
-    assert set(bins) == set(sens.CONDITIONS)
-    assert len(bins["speed"]["labels"]) == 4
-    assert len(bins["impact_angle"]["labels"]) == sens.ANGLE_BINS
+    bins = grouping.condition_groupings(sc, angle_range=(-1.0, 1.0))
+    assert set(bins) == set(grouping.CONDITIONS)
+    assert len(bins["speed"].labels) == 4
+    assert len(bins["impact_angle"].labels) == grouping.ANGLE_BINS
     rng = np.random.default_rng(0)
     values = rng.normal(size=(sc.size, 3, 2))
     values[0, 0, 0] = np.nan  # an undefined elasticity is left out, not propagated
-    agg = sens.aggregate(values, bins, ("a", "b", "c"), ("g", "h"))
-    for grouping, spec in bins.items():
-        assert sum(agg[grouping]["count"]) == sc.size, grouping
-        assert np.bincount(spec["index"], minlength=len(spec["labels"])).tolist() == \
-            agg[grouping]["count"]
+    agg = sens.aggregate_by_condition(values, bins, ("a", "b", "c"), ("g", "h"))
+    for name, by in bins.items():
+        assert sum(agg[name]["count"]) == sc.size, name
+        assert np.bincount(by.index, minlength=by.size).tolist() == agg[name]["count"]
     # Bin statistics equal a direct computation.
     speed = np.asarray(sc.nominal_speed)
     sel = np.isclose(speed, 0.75)
-    b = bins["speed"]["labels"].index("0.75 m/s")
+    b = bins["speed"].labels.index("0.75 m/s")
     assert agg["speed"]["mean"]["b"]["h"][b] == pytest.approx(values[sel, 1, 1].mean())
     assert agg["speed"]["std"]["c"]["g"][b] == pytest.approx(values[sel, 2, 0].std())
-    b0 = bins["speed"]["index"][0]
-    sel0 = bins["speed"]["index"] == b0
+    b0 = bins["speed"].index[0]
+    sel0 = bins["speed"].index == b0
     assert agg["speed"]["mean"]["a"]["g"][b0] == pytest.approx(np.nanmean(values[sel0, 0, 0]))
-    count, _ = sens.speed_angle_grid(values, bins)
-    assert count.sum() == sc.size
+    count, mean = sens.speed_angle_grid(values, bins)
+    assert count.sum() == sc.size and mean.shape == count.shape + (3, 2)
+    i, j = bins["speed"].index[1], bins["impact_angle"].index[1]
+    cell = (bins["speed"].index == i) & (bins["impact_angle"].index == j)
+    np.testing.assert_allclose(mean[i, j], values[cell].mean(0))
+
+
+def test_group_rows_by_hand():
+    """Rows of non-empty bins in bin order, crossed labels, means in the column's dtype."""
+    a = grouping.by_category("behaviour", [1, 0, 1, 1], ("static", "walking", "adversarial"))
+    b = grouping.by_category("pedestrian", [0, 0, 1, 0], ("adult", "child"))
+    rows = grouping.group_rows(grouping.cross(a, b), {"x": np.array([1.0, 2.0, 3.0, 5.0])})
+    assert rows == [{"behaviour": "static", "pedestrian": "adult", "count": 1, "x": 2.0},
+                    {"behaviour": "walking", "pedestrian": "adult", "count": 2, "x": 3.0},
+                    {"behaviour": "walking", "pedestrian": "child", "count": 1, "x": 3.0}]
+    levels = grouping.by_levels("speed", [0.5, 1.0, 0.5000001, 2.0], (0.5, 1.0))
+    rows = grouping.group_rows(levels, {"x": np.array([1.0, 2.0, 3.0, 4.0])}, std=True,
+                               count_key="repetitions")
+    assert rows == [{"speed": 0.5, "repetitions": 2, "x": 2.0, "x_std": 1.0},
+                    {"speed": 1.0, "repetitions": 1, "x": 2.0, "x_std": 0.0}]
 
 
 def test_relative_differences_use_the_sample_scale():
@@ -159,19 +178,13 @@ def test_relative_differences_use_the_sample_scale():
     assert a["correlation"] == pytest.approx(-1.0)
 
 
-def _parser():
-    parser = argparse.ArgumentParser(prog="jaxslide")
-    sens.add_sensitivity_parser(parser.add_subparsers(dest="command", required=True))
-    return parser
-
-
 def test_cli_writes_json_and_plots(tmp_path, capsys):
     cfg = tmp_path / "run.toml"
     cfg.write_text("[scenarios]\ncount = 64\nseed = 1\n[simulation]\nsubsteps = 1\n"
                    "[controller]\nmode = \"exact\"\n")
     out = tmp_path / "out"
     # fd-samples = count: the sample has the batch's shapes, so its jitted functions are reused.
-    args = _parser().parse_args(["sensitivity", "--config", str(cfg), "--out", str(out),
+    args = build_parser().parse_args(["sensitivity", "--config", str(cfg), "--out", str(out),
                                  "--count", "4", "--horizon", "1.0", "--fd-samples", "4",
                                  "--gains", "force_limit", "virtual_mass", "--per-scenario"])
     assert args.func(args) == 0
@@ -182,8 +195,8 @@ def test_cli_writes_json_and_plots(tmp_path, capsys):
     assert report["gains"] == ["force_limit", "virtual_mass"]
     assert np.asarray(report["per_scenario"]["derivative"], float).shape == (4, k, 2)
     assert set(report["finite_differences"]["modes"]) == {"smooth", "exact"}
-    for grouping in sens.CONDITIONS:
-        assert sum(report["aggregates"]["derivative"][grouping]["count"]) == 4
+    for name in grouping.CONDITIONS:
+        assert sum(report["aggregates"]["derivative"][name]["count"]) == 4
     assert "versions" in report and "jax" in report["versions"]
     for name in [f"heatmap_{m}.png" for m in sens.KEY_METRICS] + ["bars.png"]:
         assert (out / name).stat().st_size > 10_000, name
@@ -191,8 +204,7 @@ def test_cli_writes_json_and_plots(tmp_path, capsys):
     assert "FD smooth" in printed and "FD exact" in printed and "mean_force" in printed
 
 
-def test_cli_rejects_a_bad_gain_before_simulating(tmp_path):
-    args = _parser().parse_args(["sensitivity", "--out", str(tmp_path), "--gains", "mass"])
-    with pytest.raises(ValueError, match="unknown gain"):
-        args.func(args)
+def test_cli_rejects_a_bad_gain_before_simulating(tmp_path, capsys):
+    assert main(["sensitivity", "--out", str(tmp_path), "--gains", "mass"]) == 2
+    assert "unknown gain" in capsys.readouterr().err
     assert not (tmp_path / "sensitivity.json").exists()

@@ -1,0 +1,62 @@
+"""Sensitivity of the SPEC §7 metrics to the sliding-DS gains (SPEC §4), per scenario.
+
+For a batch of N collision scenarios and G gains of :class:`SlidingDSGains`, the Jacobian
+``J[i, k, g] = ∂ metric_k(scenario i) / ∂ gain_g`` at the current gains, for every float
+metric k of :class:`jaxslide.metrics.Metrics`, and the elasticities
+``E = J · gain / metric = ∂ log metric / ∂ log gain`` (unit-free, so gains of different units
+compare). Both are aggregated by condition: nominal speed, design impact angle γ₀, pedestrian
+type and behaviour.
+
+Why forward mode: the gains are shared by the whole batch, so the Jacobian has N·K rows
+(N scenarios × K = 18–23 float metrics) and only G = 4–7 columns. Forward mode gets one column per
+JVP: G tangents, pushed through the simulation together with one primal pass (``vmap`` over
+the tangent basis, as ``jax.jacfwd`` does). Reverse mode gets one row — or, with a
+per-scenario copy of the gains, one metric of every scenario — per VJP: K backward passes,
+each ~3× a forward pass, and the whole trajectory stored (or rematerialised). Measured on the
+2-core CPU (256 scenarios, 4 s, smooth mode, 4 gains): forward pass 0.22 s and the whole
+forward-mode Jacobian 0.57 s in float32, 0.3 s and 0.9–1.5 s in float64 (the default, see
+PRECISIONS), i.e. 3–5 forward passes for all 4 gains. The reverse-mode cross-check lives in
+the tests.
+
+What the derivatives mean: they are the derivatives of the simulated metric as computed,
+thresholds included. Metrics that count control periods or pick a sample time (onset and
+transient time, times above the ISO limits, sliding and frozen time, time to goal, hull
+contact time, secondary collisions; :data:`jaxslide.metrics.PIECEWISE_CONSTANT_METRICS`, flagged on the Metrics fields) are piecewise
+constant in the gains: their derivative is zero almost everywhere, in both modes (the smooth
+mode smooths the controller's switches, not these metric definitions; the soft_* surrogates of
+Metrics, where present, are smooth). For those,
+:func:`secant_sensitivities` gives a central difference over a finite step
+(:data:`SECANT_FRACTION` of each gain's range) on the whole batch, and the plots use it.
+
+The check: central finite differences ``(m(g + h) - m(g - h)) / 2h`` with a relative step
+:data:`FD_RELATIVE_STEP` on a sample of scenarios, in float64, for every gain and metric, in
+both controller modes (``smooth``, whose derivatives are continuous, and ``exact``, whose
+hard switches make the metrics discontinuous at isolated gain values), against the
+forward-mode Jacobian of the same sample, mode and precision.
+
+The package, one job per module: :mod:`~jaxslide.tune.sensitivity.jacobian` (the forward-mode
+Jacobian, elasticities, finite differences, secants), :mod:`~jaxslide.tune.sensitivity.fd_check`
+(the check against finite differences), :mod:`~jaxslide.tune.sensitivity.study` (the study of
+a batch as a JSON-ready dict) and :mod:`~jaxslide.tune.sensitivity.report` (table, JSON,
+plots). ``jaxslide sensitivity`` (:mod:`jaxslide.cli`) runs the study. The public names are
+re-exported here.
+"""
+
+from jaxslide.tune.sensitivity.fd_check import (DEFAULT_FD_SAMPLES, FD_SCALE_FLOOR,
+                                                FD_TOLERANCE, agreement,
+                                                check_against_finite_differences,
+                                                correlation, relative_differences,
+                                                sample_indices)
+from jaxslide.tune.sensitivity.jacobian import (DEFAULT_GAINS, ELASTICITY_FLOOR,
+                                                FD_RELATIVE_STEP, SECANT_FRACTION,
+                                                SENSITIVITY_METRICS, ZERO_DERIVATIVE,
+                                                Sensitivity, as_float64, check_gains,
+                                                elasticities, finite_differences,
+                                                forward_jacobian, gain_vector, metric_matrix,
+                                                metric_values, secant_sensitivities,
+                                                sensitivities, with_gains)
+from jaxslide.tune.sensitivity.report import (display_kind, format_table, plot_bars,
+                                              plot_heatmaps, write_study)
+from jaxslide.tune.sensitivity.study import (DEFAULT_HORIZON, KEY_METRICS, PRECISIONS,
+                                             aggregate_by_condition, jsonable, run_study,
+                                             speed_angle_grid, summary, versions)
