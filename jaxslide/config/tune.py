@@ -21,7 +21,7 @@ from jaxslide.config.run import RunConfig, run_config_from_dict
 from jaxslide.control.smooth import MODES
 from jaxslide.ranges import OBJECTIVE, OBJECTIVE_WEIGHT, TUNE
 from jaxslide.tune import gains as gain_map
-from jaxslide.tune.objective import RISKS, TERMS, Objective, ObjectiveWeights
+from jaxslide.tune.objective import RISKS, TERMS, Objective, ObjectiveWeights, check_term_names
 from jaxslide.validate import ConfigError, check_choice, check_number, check_unknown
 
 METHODS = ("adam", "cmaes")
@@ -106,6 +106,7 @@ def objective_from_dict(table: dict[str, Any]) -> Objective:
     weights_table = sub_table(table, "weights", "objective")
     table = {k: v for k, v in table.items() if k != "weights"}
     check_unknown("objective", table, ("risk", *OBJECTIVE))
+    check_term_names(weights_table)
     check_unknown("objective.weights", weights_table, TERMS)
     weights = ObjectiveWeights(**{
         k: float(check_number("objective.weights", k, v, *OBJECTIVE_WEIGHT))
