@@ -19,9 +19,10 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxslide import interrupt
+from jaxslide import grouping, interrupt
 from jaxslide.control.sliding_ds import CONTROLLERS, GAIN_RANGES
 from jaxslide.control.smooth import MODES, SMOOTH
+from jaxslide.config.tune import METHODS
 from jaxslide.estimation.estimators import ESTIMATORS
 from jaxslide.tune.sensitivity import (DEFAULT_FD_SAMPLES, DEFAULT_GAINS, DEFAULT_HORIZON,
                                        PRECISIONS, SECANT_FRACTION)
@@ -85,21 +86,6 @@ SIMULATE_COLUMNS = (("peak_force", "N"), ("mean_force", "N"), ("transient_time",
                     ("secondary_collisions", "-"))
 
 
-def format_columns(rows: list[dict], columns) -> str:
-    """A text table of ``rows``: one column per entry of ``columns`` (a key, or (key, unit)),
-    each as wide as its full name; numbers with 3 decimals, units on a second header line."""
-    columns = [(c, "") if isinstance(c, str) else c for c in columns]
-    cells = [[f"{r[k]:.3f}" if isinstance(r[k], float) else str(r[k]) for k, _ in columns]
-             for r in rows]
-    widths = [max([len(k), len(f"[{u}]")] + [len(row[i]) for row in cells])
-              for i, (k, u) in enumerate(columns)]
-    lines = ["  ".join(k.rjust(w) for (k, _), w in zip(columns, widths)),
-             "  ".join((f"[{u}]" if u else "").rjust(w) for (_, u), w in zip(columns, widths))]
-    lines.append("-" * len(lines[0]))
-    lines += ["  ".join(c.rjust(w) for c, w in zip(row, widths)) for row in cells]
-    return "\n".join(lines)
-
-
 def _simulate(args) -> int:
     import jax
 
@@ -114,7 +100,8 @@ def _simulate(args) -> int:
     rows = _summarise(result.metrics, scenarios)
     print(f"{scenarios.size} scenarios, controller {run.params.controller.kind} "
           f"({run.params.controller.mode}), horizon {run.sim.horizon} s; means per group")
-    print(format_columns(rows, ("behaviour", "pedestrian", "count") + SIMULATE_COLUMNS))
+    print(grouping.format_columns(rows, ("behaviour", "pedestrian", "count")
+                                  + SIMULATE_COLUMNS))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     per_scenario = {k: np.asarray(getattr(result.metrics, k)).astype(float).tolist()
@@ -225,7 +212,7 @@ def _add_tune_parser(sub):
     tu.add_argument("--config", default="configs/tune.toml",
                     help="tuning config (default configs/tune.toml)")
     tu.add_argument("--out", required=True, help="output directory")
-    tu.add_argument("--method", choices=("adam", "cmaes"), help="override tune.method")
+    tu.add_argument("--method", choices=METHODS, help="override tune.method")
     tu.add_argument("--steps", type=int, help="override tune.steps")
     tu.add_argument("--resume", action="store_true",
                     help="continue from DIR/checkpoint.npz (same config)")

@@ -4,7 +4,8 @@ One :class:`Grouping` partitions a batch of N scenarios into B labelled bins; th
 ``jaxslide simulate`` (behaviour × pedestrian), the tuner's report (per speed, per
 pedestrian type), Experiment A (per paper speed) and the sensitivity study (all four
 conditions, and speed × angle) are built from it with :func:`group_rows` (one row of means
-per non-empty bin) or :func:`group_stats` (NaN-aware mean and std of an array per bin).
+per non-empty bin) or :func:`group_stats` (NaN-aware mean and std of an array per bin), and
+printed with :func:`format_columns`.
 Host-side NumPy: it runs on results, after the simulation.
 """
 
@@ -193,3 +194,18 @@ def group_stats(values, grouping: Grouping) -> tuple[np.ndarray, np.ndarray, np.
         means.append(mean)
         stds.append(std)
     return np.asarray(counts, int), np.stack(means, 0), np.stack(stds, 0)
+
+
+def format_columns(rows: list[dict], columns) -> str:
+    """A text table of ``rows``: one column per entry of ``columns`` (a key, or (key, unit)),
+    each as wide as its full name; numbers with 3 decimals, units on a second header line."""
+    columns = [(c, "") if isinstance(c, str) else c for c in columns]
+    cells = [[f"{r[k]:.3f}" if isinstance(r[k], float) else str(r[k]) for k, _ in columns]
+             for r in rows]
+    widths = [max([len(k), len(f"[{u}]")] + [len(row[i]) for row in cells])
+              for i, (k, u) in enumerate(columns)]
+    lines = ["  ".join(k.rjust(w) for (k, _), w in zip(columns, widths)),
+             "  ".join((f"[{u}]" if u else "").rjust(w) for (_, u), w in zip(columns, widths))]
+    lines.append("-" * len(lines[0]))
+    lines += ["  ".join(c.rjust(w) for c, w in zip(row, widths)) for row in cells]
+    return "\n".join(lines)

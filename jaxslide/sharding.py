@@ -27,9 +27,8 @@ The CPU backend has one device unless XLA is told otherwise, before ``jax`` is i
     XLA_FLAGS=--xla_force_host_platform_device_count=2 python ...
 
 XLA:CPU then runs each device's program on its own thread, so the batch's two halves run
-in parallel on two cores: on the 2-core CI machine (jax 0.10.2, batch 4096, 2 s horizon)
-the forward pass went from 1.55e6 to 2.9–3.0e6 scenario-steps/s and ``value_and_grad``
-(remat) from 4.6e5 to 9.8e5 (an otherwise idle machine; a busy second core takes it all).
+in parallel on two cores: about twice the throughput on the 2-core CI machine when its
+second core is idle (README, "Several devices and hosts").
 
 To simulate on some devices only, set the mesh: ``with jax.set_mesh(batch_mesh(devices)):``
 around the calls (and :func:`shard_scenarios` onto the same mesh). Inputs committed to one

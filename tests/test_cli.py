@@ -71,9 +71,8 @@ def test_a_bad_out_is_refused_before_any_work(command, tmp_path, capsys, monkeyp
     def never(args):
         raise AssertionError("the command ran")
 
-    for name in ("_simulate", "_tune", "_experiment_paper_speeds"):
+    for name in ("_simulate", "_tune", "_experiment_paper_speeds", "_sensitivity"):
         monkeypatch.setattr(cli, name, never)
-    monkeypatch.setattr(cli, "_run_sensitivity", never, raising=False)
     afile = tmp_path / "afile"
     afile.write_text("")
     for out, message in ((afile, "is a file, not a folder"),

@@ -353,3 +353,15 @@ def test_cli_tune(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "held-out objective" in out and "gains.json" in out
     assert main(["tune", "--config", str(tmp_path / "absent.toml"), "--out", str(tmp_path)]) == 2
+
+
+def test_a_run_folder_of_another_config_is_not_overwritten(tmp_path, monkeypatch):
+    """Rerunning into a folder that holds another config's run stops before any work (the
+    simulation is never called) and leaves that run's files as they were."""
+    (tmp_path / "config.json").write_text('{"settings": {"steps": 99}}\n')
+    (tmp_path / "gains.json").write_text('{"force_limit": 30.0}\n')
+    monkeypatch.setattr(tuner, "held_out", lambda config: pytest.fail("the run started"))
+    with pytest.raises(ValueError, match="holds a tuning run with another config"):
+        tuner.tune(tune_config_from_dict(TINY), tmp_path, progress=False, log=lambda *_: None)
+    assert (tmp_path / "gains.json").read_text() == '{"force_limit": 30.0}\n'
+    assert (tmp_path / "config.json").read_text() == '{"settings": {"steps": 99}}\n'

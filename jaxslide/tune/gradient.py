@@ -28,23 +28,12 @@ def clipped_gradient(config: TuneConfig, params: SimParams, sim: SimConfig):
 
     Through 10 s of contact the per-scenario gradients are heavy-tailed, and the few largest
     (chaotic contact sequences, whose gradient describes the objective only over a tiny
-    neighbourhood) set the sign of the batch mean. Measured on ``configs/tune.toml``
-    (1,024 scenarios; cosine of four 256-scenario batch gradients with the central secant of
-    the exact objective over ±0.05 in z, on the same scenarios;
-    ``benchmarks/gradient_quality.py``):
-
-    =======================  =====================  ==========  ==========  =========
-    M, λ_n, F_n, ξ_max       norm median/90 %/max   plain mean  clip 90 %   clip 50 %
-    =======================  =====================  ==========  ==========  =========
-    2, 0.5, 45, 0.5 (paper)  0.58 / 3.9 / 7.1e4     −0.68–0.81  0.89–0.97   0.79–0.83
-    0.6, 0.5, 22, 0.9        1.0 / 5.1 / 2.6e3      −0.04–0.99  0.80–0.91   0.90–0.92
-    0.3, 0.5, 21, 0.97       0.79 / 1,200 / 2.0e12  −0.97–0.45  −0.99–0.90  0.66–0.76
-    =======================  =====================  ==========  ==========  =========
-
-    Near the optimum (the last row: a light, fast law) more than a tenth of the scenarios are
-    chaotic (norms up to 1e12, and not reproducible: they change with the compilation's
-    rounding), so a 90 % clip lets them through; clipped at the median
-    (``scenario_clip = 0.5``, the default) every batch pointed downhill at all three points.
+    neighbourhood) set the sign of the batch mean. Near the optimum (a light, fast law) more
+    than a tenth of the scenarios are chaotic (their gradients are huge and not reproducible:
+    they change with the compilation's rounding), so a 90 % clip lets them through; clipped at
+    the median (``scenario_clip = 0.5``, the default) the batch gradient points downhill at the
+    paper's gains, half-way and near the optimum (``benchmarks/gradient_quality.py`` measures
+    the cosine with the exact objective's secant; the table is in the README's tuning section).
 
     So: the per-scenario Jacobian J (N, G) of the costs in forward mode (one tangent per tuned
     gain), the scenario weights w = ∂ aggregate / ∂ costs (1/N for the mean; CVaR: the worst

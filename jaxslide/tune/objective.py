@@ -5,26 +5,26 @@ respect to the gains is informative (the counted metrics — time above a limit,
 time, time frozen, collision episodes — are piecewise constant in the gains, so their smooth
 surrogates of :mod:`jaxslide.metrics` stand in for them):
 
-==============================  ===============================================  ======  =======
-term                            per scenario                                     weight  at M0
-==============================  ===============================================  ======  =======
-``time_above_limit``            soft time above the ISO/TS 15066 quasi-static    2.0     0.136
+==============================  ===============================================  ======
+term                            per scenario                                     weight
+==============================  ===============================================  ======
+``time_above_limit``            soft time above the ISO/TS 15066 quasi-static    2.0
                                 limit (130 N), Σ over pedestrians [s] / 1 s
-``impulse_above_limit``         impulse above the quasi-static + above the       1.0     2.94
+``impulse_above_limit``         impulse above the quasi-static + above the       1.0
                                 transient limit (260 N) [N·s] / 10 N·s
-``peak_force``                  peak bumper force / 260 N (the transient limit)  0.5     1.55
-``force_tracking``              RMS of f - F_n over the (soft) sliding phase     0.5     0.834
+``peak_force``                  peak bumper force / 260 N (the transient limit)  0.5
+``force_tracking``              RMS of f - F_n over the (soft) sliding phase     0.5
                                 (``soft_force_rms``) / 20 N, in band units
-``out_of_band_time``            soft time in contact outside F_n ± 20 N / 1 s    0.5     3.76
+``out_of_band_time``            soft time in contact outside F_n ± 20 N / 1 s    0.5
                                 (``soft_out_of_band_time``)
-``progress``                    1 - progress / start distance to the attractor   5.0     0.140
-``frozen_time``                 soft time slower than 0.05 m/s before arrival    0.5     1.16
+``progress``                    1 - progress / start distance to the attractor   5.0
+``frozen_time``                 soft time slower than 0.05 m/s before arrival    0.5
                                 [s] / 1 s
-``hull_and_bystander_impulse``  (hull impulse + bystander impulse) / 10 N·s      1.0     1.27
-==============================  ===============================================  ======  =======
+``hull_and_bystander_impulse``  (hull impulse + bystander impulse) / 10 N·s      1.0
+==============================  ===============================================  ======
 
-"at M0": the term's mean at the paper's gains on the held-out set of ``configs/tune.toml``
-(2,048 scenarios, 10 s, exact mode). The weights bring every weighted term to 0.3–3 there, with
+The weights bring every weighted term to order one at the paper's gains on the held-out set
+of ``configs/tune.toml`` (each term's value there is in the README's tuning section), with
 the safety terms (time and impulse above the ISO limits) and the collisions with others
 largest; progress is weighted up so that a controller that freezes cannot look safe. Over
 the batch the costs are combined by their ``mean`` or, with ``risk = "cvar"``, by the

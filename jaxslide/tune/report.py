@@ -13,7 +13,7 @@ import numpy as np
 
 from jaxslide import grouping
 from jaxslide.control.sliding_ds import GAIN_RANGES
-from jaxslide.metrics import METRIC_NAMES
+from jaxslide.metrics import METRIC_NAMES, METRIC_UNITS
 from jaxslide.tune import gains as gain_map
 from jaxslide.simulate import start_distance
 from jaxslide.tune.objective import eval_sim, evaluation_params, make_objective, objective_terms
@@ -67,12 +67,12 @@ def format_report(before: dict, after: dict, gains_before: dict, gains_after: di
              f"held-out objective: {before['objective']:.4f} -> {after['objective']:.4f}"]
     keys = ("objective", "peak_force", "mean_force", "transient_time", "time_above_quasi_static",
             "progress", "frozen_time", "hull_contact_time")
+    columns = [(k, METRIC_UNITS.get(k, "-")) for k in keys]
     for group, label in (("per_speed", "speed"), ("per_pedestrian", "pedestrian")):
-        head = f"{label:<10} {'n':>4} " + " ".join(f"{k[:13]:>15}" for k in keys)
-        lines += ["", head, "-" * len(head)]
-        for b, a in zip(before[group], after[group]):
-            lines.append(f"{b[label]:<10} {b['count']:>4} " + " ".join(
-                f"{b[k]:>7.2f}→{a[k]:<7.2f}" for k in keys))
+        rows = [{label: str(b[label]), "count": b["count"],
+                 **{k: f"{b[k]:.2f} → {a[k]:.2f}" for k in keys}}
+                for b, a in zip(before[group], after[group])]
+        lines += ["", grouping.format_columns(rows, [label, "count", *columns])]
     return "\n".join(lines)
 
 

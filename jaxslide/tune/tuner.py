@@ -111,6 +111,13 @@ def stalled(curves: list[dict], settings: TuneSettings) -> bool:
 # The run
 
 
+def _read_json(path: Path):
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None  # unreadable: treated as another run's, never overwritten
+
+
 def _json_source(config: TuneConfig) -> dict:
     return json.loads(json.dumps(config.source, default=str))
 
@@ -125,9 +132,10 @@ def tune(config: TuneConfig, out, resume: bool = False, progress: bool = True,
                 "objective": dataclasses.asdict(config.objective)}
     resolved = json.loads(json.dumps(resolved))
     config_file = out / "config.json"
-    if resume and config_file.is_file() and json.loads(config_file.read_text()) != resolved:
-        raise ValueError(f"{config_file}: the run in {out} used a different config; use a new "
-                         f"--out directory or the same config to resume")
+    if config_file.is_file() and _read_json(config_file) != resolved:
+        # Never overwrite another run's results: rerunning the same config is fine.
+        raise ValueError(f"{out} holds a tuning run with another config ({config_file}); use "
+                         f"a new --out folder, or the same config to rerun or --resume it")
     config_file.write_text(json.dumps(resolved, indent=2) + "\n")
 
     names = s.gains

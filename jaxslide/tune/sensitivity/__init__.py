@@ -12,11 +12,9 @@ Why forward mode: the gains are shared by the whole batch, so the Jacobian has N
 JVP: G tangents, pushed through the simulation together with one primal pass (``vmap`` over
 the tangent basis, as ``jax.jacfwd`` does). Reverse mode gets one row — or, with a
 per-scenario copy of the gains, one metric of every scenario — per VJP: K backward passes,
-each ~3× a forward pass, and the whole trajectory stored (or rematerialised). Measured on the
-2-core CPU (256 scenarios, 4 s, smooth mode, 4 gains): forward pass 0.22 s and the whole
-forward-mode Jacobian 0.57 s in float32, 0.3 s and 0.9–1.5 s in float64 (the default, see
-PRECISIONS), i.e. 3–5 forward passes for all 4 gains. The reverse-mode cross-check lives in
-the tests.
+each ~3× a forward pass, and the whole trajectory stored (or rematerialised). The whole
+forward-mode Jacobian costs a few forward passes (README, "Sensitivity studies"). The
+reverse-mode cross-check lives in the tests.
 
 What the derivatives mean: they are the derivatives of the simulated metric as computed,
 thresholds included. Metrics that count control periods or pick a sample time (onset and

@@ -27,10 +27,9 @@ DEFAULT_GAINS = ("virtual_mass", "normal_damping", "force_limit", "max_contact_s
 #: The float metrics that get a derivative (all but the indicators), in METRIC_NAMES order.
 SENSITIVITY_METRICS = tuple(n for n in METRIC_NAMES if n not in INDICATOR_METRICS)
 
-#: Central-difference step, relative to max(|gain|, 1) (float64). Measured on 8 default
-#: scenarios (4 s): at 1e-5 to 1e-7 rounding noise of the simulation dominates small
-#: derivatives (peak force vs λ_n: error ∝ 1/h, up to 1 % of the sample's scale at 1e-7);
-#: at 1e-3 the steps start to straddle exact-mode switches (3.5 % of pairs off at 16 samples).
+#: Central-difference step, relative to max(|gain|, 1) (float64): smaller steps let the
+#: simulation's rounding noise dominate small derivatives (error ∝ 1/h), larger ones start to
+#: straddle exact-mode switches (README, "Sensitivity studies").
 FD_RELATIVE_STEP = 1e-4
 #: Below this absolute derivative scale a (metric, gain) pair counts as identically zero.
 ZERO_DERIVATIVE = 1e-9

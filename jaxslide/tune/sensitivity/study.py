@@ -33,13 +33,11 @@ from jaxslide.tune.sensitivity.jacobian import (DEFAULT_GAINS, ELASTICITY_FLOOR,
 KEY_METRICS = ("peak_force", "mean_force", "transient_time", "progress") + tuple(
     n for n in ("soft_out_of_band_time",) if n in METRIC_NAMES)
 
-#: Floating-point precision of a study. float64 is the default: in float32 the forward-mode
-#: derivatives of a 4 s run differ from float64 by more than 1 % in 15–55 % of the scenarios
-#: (peak force worst, correlation over the batch down to 0.85 for progress), even with the
-#: sensor noise off, while the metrics agree to a median 2e-5: the contact dynamics amplify
-#: rounding in the tangents. On the 2-core CPU float64 costs about 2× (1.0 s against 0.5 s
-#: for 256 scenarios, 4 gains, 4 s). Note that jax.random draws a different sensor-noise
-#: sequence in float64, so a float64 study sees other noise than a float32 ``simulate``.
+#: Floating-point precision of a study. float64 is the default: the contact dynamics amplify
+#: rounding in the tangents, so float32 derivatives of contact runs are off by more than 1 %
+#: in many scenarios while the metrics themselves agree (README, "Sensitivity studies"); float64
+#: costs about 2× on the CPU. Note that jax.random draws a different sensor-noise sequence in
+#: float64, so a float64 study sees other noise than a float32 ``simulate``.
 PRECISIONS = ("float64", "float32")
 
 #: Default horizon of the command-line study [s] (a 4 s run covers approach, impact,
