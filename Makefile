@@ -16,7 +16,7 @@ demo: $(STAMP)
 	$(BIN)/jaxslide tune --config configs/tune.toml --out results/tune
 
 test: $(STAMP)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q --durations=25
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_sim.py --json results/bench_sim.json
