@@ -62,27 +62,21 @@ def test_version():
     assert out.startswith("jaxslide ") and out.split()[1][0].isdigit()
 
 
-@pytest.mark.parametrize("command", [["simulate"], ["sensitivity"],
-                                     ["experiment", "paper-speeds"], ["tune"]])
-def test_a_bad_out_is_refused_before_any_work(command, tmp_path, capsys, monkeypatch):
-    """--out that is a file or lies under one: one line, exit 2, and the command never runs."""
-    import jaxslide.cli as cli
-
-    def never(args):
-        raise AssertionError("the command ran")
-
-    for name in ("_simulate", "_tune", "_experiment_paper_speeds", "_sensitivity"):
-        monkeypatch.setattr(cli, name, never)
+@pytest.mark.parametrize("command", [
+    ["simulate", "--config", "missing.toml"], ["sensitivity", "--config", "missing.toml"],
+    ["tune", "--config", "missing.toml"],
+    ["experiment", "paper-speeds", "--horizon", "0.01", "--controllers", "none", "--no-plots"]])
+def test_a_bad_out_is_refused_before_any_work(command, tmp_path, capsys):
+    """--out that is a file or lies under one: one line, exit 2, before the command starts
+    (the config file named does not exist: had the command started, that would be the
+    error; the experiment would fail only after simulating)."""
     afile = tmp_path / "afile"
     afile.write_text("")
     for out, message in ((afile, "is a file, not a folder"),
-                         (afile / "sub", f"lies under {afile}, which is a file")):
-        try:
-            rc = main(command + ["--out", str(out)])
-        except AssertionError:
-            pytest.fail(f"{command} ran with --out {out}")
-        assert rc == 2
-        assert message in capsys.readouterr().err
+                         (afile / "sub", f"lies under {afile}, which is a file, not a folder")):
+        assert main(command + ["--out", str(out)]) == 2
+        err = capsys.readouterr().err
+        assert err.strip() == f"jaxslide: error: --out {out}: {message}", err
 
 
 def test_a_file_output_that_is_a_folder_is_refused(tmp_path, capsys):
