@@ -1,12 +1,29 @@
-"""Shared fixtures: small scenario batches and tolerances."""
+"""Shared fixtures: small scenario batches and tolerances; one compilation cache per run.
 
+Many tests compile the same programs (each ``tune`` run, each command-line call, each
+subprocess builds its jitted functions anew): XLA's persistent compilation cache, in a
+temporary folder of this test run (set before JAX starts, so the subprocesses the tests
+start inherit it), compiles each of them once. The folder is removed when the run ends, so
+no run sees another's entries.
+"""
+
+import atexit
 import os
+import shutil
+import tempfile
 from pathlib import Path
 
-import numpy as np
-import pytest
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+    _CACHE = tempfile.mkdtemp(prefix="jaxslide-tests-xla-")
+    atexit.register(shutil.rmtree, _CACHE, ignore_errors=True)
+    os.environ.update(JAX_COMPILATION_CACHE_DIR=_CACHE,
+                      JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+                      JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
 
-from jaxslide.model.scenarios import BEHAVIOURS, PEDESTRIAN_TYPES, build_scenarios
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+from jaxslide.model.scenarios import BEHAVIOURS, PEDESTRIAN_TYPES, build_scenarios  # noqa: E402
 
 
 def head_on_scenarios(speeds, angle=np.pi / 6, approach_time=0.3, behaviour="static",
