@@ -20,11 +20,11 @@ def _weights(seed=0, scaled=True):
     key = jax.random.key(seed)
     w = lstm.init_weights(key, input_scale=np.array([50, 50, 5, 5, 5, 10.0]) if scaled else None,
                           output_scale=np.array([40.0, 30.0, 8.0]) if scaled else None)
-    # Random (not initialiser-shaped) weights exercise every unit and saturation region.
-    leaves, tree = jax.tree_util.tree_flatten(w.params)
-    keys = jax.random.split(jax.random.key(seed + 1), len(leaves))
-    leaves = [x + 0.5 * jax.random.normal(k, x.shape) for x, k in zip(leaves, keys)]
-    return w.replace(params=jax.tree_util.tree_unflatten(tree, leaves))
+    # Random (not initialiser-shaped) weights exercise every unit and saturation region
+    # (drawn with NumPy: no compilation per leaf shape).
+    rng = np.random.default_rng(seed + 1)
+    return w.replace(params=jax.tree_util.tree_map(
+        lambda x: x + np.float32(0.5) * rng.standard_normal(x.shape, np.float32), w.params))
 
 
 def _windows(rng, n):
@@ -124,20 +124,21 @@ def test_gradients_match_central_differences(rng):
     with jax.enable_x64(True):
         w = jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float64), _weights())
         x = jnp.asarray(_windows(rng, 1)[0], jnp.float64) * 0.3
-        for out in range(3):
-            f = lambda window: lstm.predict(w, window)[out]
-            g = np.asarray(jax.grad(f)(x))
-            assert np.all(np.isfinite(g))
-            for idx in [(0, 0), (5, 0), (5, 1), (3, 5), (2, 2)]:
-                e = np.zeros((6, 6))
-                e[idx] = FD_STEP
-                fd = (float(f(x + e)) - float(f(x - e))) / (2 * FD_STEP)
-                assert abs(fd - g[idx]) <= FD_TOLERANCE * max(1.0, abs(fd)) + 1e-7, (out, idx)
+        predict = jax.jit(lstm.predict)
+        jac = np.asarray(jax.jit(jax.jacrev(lstm.predict, argnums=1))(w, x))  # (3, 6, 6)
+        assert np.all(np.isfinite(jac))
+        for idx in [(0, 0), (5, 0), (5, 1), (3, 5), (2, 2)]:
+            e = np.zeros((6, 6))
+            e[idx] = FD_STEP
+            fd = (np.asarray(predict(w, x + e)) - np.asarray(predict(w, x - e))) / (2 * FD_STEP)
+            for out in range(3):
+                assert abs(fd[out] - jac[(out, *idx)]) <= (
+                    FD_TOLERANCE * max(1.0, abs(fd[out])) + 1e-7), (out, idx)
         # A recurrent weight, through all six steps.
-        f = lambda hk: lstm.predict(w.replace(params={**w.params, "lstm": {
-            **w.params["lstm"], "hf": {**w.params["lstm"]["hf"], "kernel": hk}}}), x)[0]
+        f = jax.jit(lambda hk: lstm.predict(w.replace(params={**w.params, "lstm": {
+            **w.params["lstm"], "hf": {**w.params["lstm"]["hf"], "kernel": hk}}}), x)[0])
         hk = w.params["lstm"]["hf"]["kernel"]
-        g = np.asarray(jax.grad(f)(hk))
+        g = np.asarray(jax.jit(jax.grad(f))(hk))
         e = np.zeros(hk.shape)
         e[3, 7] = FD_STEP
         fd = (float(f(hk + e)) - float(f(hk - e))) / (2 * FD_STEP)

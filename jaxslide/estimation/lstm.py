@@ -111,7 +111,8 @@ class LSTMWeights:
 
 def init_weights(key, input_scale=None, output_scale=None) -> LSTMWeights:
     """Fresh weights (Flax initialisers; the forget-gate bias starts at 1 as in Keras)."""
-    params = MODEL.init(key, jnp.zeros((1, WINDOW, CHANNELS), jnp.float32))["params"]
+    # One compiled initialiser (op by op, Flax's init compiles each of its ~100 operations).
+    params = jax.jit(MODEL.init)(key, jnp.zeros((1, WINDOW, CHANNELS), jnp.float32))["params"]
     params = jax.tree_util.tree_map(lambda x: x, params)  # plain nested dicts
     params["lstm"]["hf"]["bias"] = params["lstm"]["hf"]["bias"] + 1.0
     return LSTMWeights(
