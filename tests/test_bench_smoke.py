@@ -183,3 +183,24 @@ def test_gradient_quality_writes_the_json(tmp_path):
     (values,) = json.loads(out.read_text())["points"]
     assert set(values) == {"gains", "objective_exact", "objective_smooth"}
     assert values["objective_exact"] == point["objective_exact"]
+
+
+def test_compare_outputs_finds_every_difference_and_maps_the_renamed_terms(tmp_path):
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    from compare_outputs import differences, main
+
+    before = {"terms": {"transient_time": 1.0}, "metrics": {"transient_time": 2.0},
+              "seconds": 3.0, "rows": [1.0, 2.0]}
+    after = {"terms": {"out_of_band_time": 1.0}, "metrics": {"transient_time": 2.0},
+             "seconds": 9.0, "rows": [1.0, 2.0]}
+    assert differences(before, after, "r", 0.0) == []  # renamed term matched, timing skipped
+    after["metrics"]["transient_time"] = 2.0 + 1e-12
+    after["rows"].append(3.0)
+    assert differences(before, after, "r", 0.0) == [
+        "r.metrics.transient_time: 2.0 vs 2.000000000001", "r.rows: a list of 2 before, 3 after"]
+    assert differences({"a": 1.0}, {"a": 1.0 + 1e-9}, "r", 1e-6) == []
+    for name, tree in (("before", before), ("after", after)):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "x.json").write_text(json.dumps(tree))
+    assert main([str(tmp_path / "before"), str(tmp_path / "after")]) == 1
+    assert main([str(tmp_path / "before"), str(tmp_path / "before")]) == 0
