@@ -72,7 +72,6 @@ def _estimator_weights(name, lstm_file, svr_prefix):
 
 def _summarise(metrics, scenarios) -> list[dict]:
     """Mean of every metric per behaviour × pedestrian type (non-empty cells)."""
-    from jaxslide import grouping
     from jaxslide.metrics import METRIC_NAMES
 
     cells = grouping.cross(grouping.by_behaviour(scenarios), grouping.by_pedestrian(scenarios))
@@ -80,17 +79,16 @@ def _summarise(metrics, scenarios) -> list[dict]:
                                        for k in METRIC_NAMES})
 
 
-#: The metrics in the ``simulate`` summary, with their units.
-SIMULATE_COLUMNS = (("peak_force", "N"), ("mean_force", "N"), ("transient_time", "s"),
-                    ("progress", "m"), ("frozen_time", "s"), ("time_above_quasi_static", "s"),
-                    ("secondary_collisions", "-"))
+#: The metrics in the ``simulate`` summary (units from their Metrics fields).
+SIMULATE_COLUMNS = ("peak_force", "mean_force", "transient_time", "progress", "frozen_time",
+                    "time_above_quasi_static", "secondary_collisions")
 
 
 def _simulate(args) -> int:
     import jax
 
     from jaxslide.config import load_run_config
-    from jaxslide.metrics import METRIC_NAMES
+    from jaxslide.metrics import METRIC_NAMES, METRIC_UNITS
     from jaxslide.model.scenarios import generate_scenarios
     from jaxslide.simulate import simulate
 
@@ -100,8 +98,8 @@ def _simulate(args) -> int:
     rows = _summarise(result.metrics, scenarios)
     print(f"{scenarios.size} scenarios, controller {run.params.controller.kind} "
           f"({run.params.controller.mode}), horizon {run.sim.horizon} s; means per group")
-    print(grouping.format_columns(rows, ("behaviour", "pedestrian", "count")
-                                  + SIMULATE_COLUMNS))
+    print(grouping.format_columns(rows, ["behaviour", "pedestrian", "count"]
+                                  + [(k, METRIC_UNITS[k]) for k in SIMULATE_COLUMNS]))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     per_scenario = {k: np.asarray(getattr(result.metrics, k)).astype(float).tolist()
@@ -354,7 +352,7 @@ def _add_estimator_parser(sub):
     pr.add_argument("--weights", required=True, help="LSTM weights file")
     pr.add_argument("--input", required=True, help="raw sensor log (.npy or .csv)")
     pr.add_argument("--out", required=True, help="output file (.npy or .csv)")
-    pr.set_defaults(func=_estimator_predict)
+    pr.set_defaults(func=_estimator_predict, out_is_file=True)
 
     im = est_sub.add_parser(
         "import-tflite", help="import the paper's published TFLite model",
@@ -362,7 +360,7 @@ def _add_estimator_parser(sub):
                     "write its weights in jaxslide's format.")
     im.add_argument("path", help="the .tflite file")
     im.add_argument("--out", required=True, help="output weights file (.npz)")
-    im.set_defaults(func=_estimator_import_tflite)
+    im.set_defaults(func=_estimator_import_tflite, out_is_file=True)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -421,39 +419,43 @@ class OutputError(ValueError):
     """An output path that cannot be written: reported before any work is done."""
 
 
-def check_output_dir(path: str) -> Path:
+def _check_folders(flag: str, path: str, folders) -> None:
+    """Of ``folders`` (``path`` or its parents, nearest first): none that exists is a file,
+    and the nearest existing one is writable; errors name ``flag`` and ``path``."""
+    for folder in folders:
+        if folder.exists():
+            if not folder.is_dir():
+                where = "is" if folder == Path(path) else f"lies under {folder}, which is"
+                raise OutputError(f"{flag} {path}: {where} a file, not a folder")
+            if not os.access(folder, os.W_OK | os.X_OK):
+                raise OutputError(f"{flag} {path}: {folder} is not writable")
+            return
+
+
+def check_output_dir(path: str, flag: str = "--out") -> Path:
     """Check, before any work, that the output folder ``path`` can be created or written: no
     part of it is a file, and its nearest existing folder is writable. Nothing is created
     here (a run that fails on its config leaves no folder behind)."""
     out = Path(path)
-    for folder in (out, *out.parents):
-        if folder.exists():
-            if not folder.is_dir():
-                where = "is" if folder == out else f"lies under {folder}, which is"
-                raise OutputError(f"--out {path}: {where} a file, not a folder")
-            if not os.access(folder, os.W_OK | os.X_OK):
-                raise OutputError(f"--out {path}: {folder} is not writable")
-            break
+    _check_folders(flag, path, (out, *out.parents))
     return out
 
 
 def check_output_file(path: str, flag: str = "--out") -> Path:
-    """Check, before any work, that the file ``path`` can be written (see
-    :func:`check_output_dir` for its folder)."""
+    """Check, before any work, that the file ``path`` can be written: it is not a folder,
+    and its folder passes :func:`check_output_dir`'s checks."""
     out = Path(path)
     if out.is_dir():
         raise OutputError(f"{flag} {path}: is a folder; give a file name")
-    check_output_dir(str(out.parent))
+    _check_folders(flag, path, out.parents)
     return out
 
 
-#: Commands whose ``--out`` is a file, not a folder.
-FILE_OUTPUTS = ("_estimator_predict", "_estimator_import_tflite")
-
-
 def _check_outputs(args) -> None:
+    """The command's outputs: ``--out`` (a file where its parser sets ``out_is_file``, else
+    a folder) and ``--json``."""
     if getattr(args, "out", None) is not None:
-        if args.func.__name__ in FILE_OUTPUTS:
+        if getattr(args, "out_is_file", False):
             check_output_file(args.out)
         else:
             check_output_dir(args.out)

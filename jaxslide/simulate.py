@@ -48,9 +48,12 @@ from jaxslide.validate import check_fields
 
 @pytree_dataclass
 class SimParams:
-    """Everything that may be tuned or perturbed: controller gains, plant, planner, and the
-    learned estimator's weights (None for the ``ideal`` and ``raw`` estimators; see
-    :mod:`jaxslide.estimation.estimators`)."""
+    """Everything that may be tuned or perturbed: controller gains, the backend's plant
+    parameters, the planner's parameters, and the learned estimator's weights (None for the
+    ``ideal`` and ``raw`` estimators; see :mod:`jaxslide.estimation.estimators`). ``plant``
+    and ``planner`` are of the types the stages named by :class:`SimConfig` take
+    (``params_type``; the defaults: the planar backend's and the linear DS's), checked
+    before tracing."""
 
     controller: ControllerParams = ControllerParams()
     plant: PlantParams = PlantParams()

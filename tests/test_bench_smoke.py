@@ -143,7 +143,6 @@ def test_gradient_quality_clip_is_the_tuners_clipped_gradient():
     from jaxslide.config import tune_config_from_dict
     from jaxslide.control.sliding_ds import SlidingDSGains
     from jaxslide.tune import gains as gain_map
-    from jaxslide.tune import tuner
     from jaxslide.tune.gradient import clipped_gradient
     from jaxslide.tune.objective import eval_sim, make_objective, training_params
     from jaxslide.tune.streams import minibatch

@@ -83,3 +83,13 @@ def test_a_file_output_that_is_a_folder_is_refused(tmp_path, capsys):
     assert main(["estimator", "predict", "--weights", "w.npz", "--input", "log.csv",
                  "--out", str(tmp_path)]) == 2
     assert "is a folder; give a file name" in capsys.readouterr().err
+
+
+def test_a_file_output_under_a_file_names_the_whole_path(tmp_path, capsys):
+    afile = tmp_path / "afile"
+    afile.write_text("")
+    out = afile / "est.csv"
+    assert main(["estimator", "predict", "--weights", "w.npz", "--input", "log.csv",
+                 "--out", str(out)]) == 2
+    assert capsys.readouterr().err.strip() == (
+        f"jaxslide: error: --out {out}: lies under {afile}, which is a file, not a folder")

@@ -133,9 +133,8 @@ def _worker() -> dict:
     out["grad_plain"] = [float(x) for x in jax.tree_util.tree_leaves(g_plain)]
 
     # The tuner's gradient: forward-mode per-scenario Jacobian, quantile clip over the batch.
-    from jaxslide.tune import gains as gain_map
     from jaxslide.config import tune_config_from_dict
-    from jaxslide.tune import tuner
+    from jaxslide.tune import gains as gain_map
     from jaxslide.tune.gradient import clipped_gradient
     from jaxslide.tune.objective import eval_sim, training_params
     config = tune_config_from_dict({"simulation": {"horizon": HORIZON}})

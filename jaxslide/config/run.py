@@ -22,10 +22,10 @@ from typing import Any
 from jaxslide.config.read import as_float, load, sub_table
 from jaxslide.control.smooth import MODES
 from jaxslide.control.sliding_ds import CONTROLLERS, SPEED_BOUNDS, ControllerParams, SlidingDSGains
-from jaxslide.stages import BACKENDS, ESTIMATORS, PLANNERS
 from jaxslide.model.scenarios import ScenarioConfig
 from jaxslide.ranges import CONTROLLER, GAIN_RANGES, SIMULATION
 from jaxslide.simulate import SimConfig, SimParams
+from jaxslide.stages import BACKENDS, ESTIMATORS, PLANNERS
 from jaxslide.validate import ConfigError, check_choice, check_number, check_unknown
 
 #: [simulation] fields naming the learned estimator's files, per estimator; relative paths
