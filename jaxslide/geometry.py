@@ -10,11 +10,14 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
+from jaxslide_runtime import qolo
+
 from jaxslide.pytree import pytree_dataclass
 
-#: Qolo bumper radius r_b [m] and bumper-centre offset l from the axle [m] (SPEC §1).
-QOLO_BUMPER_RADIUS = 0.33
-QOLO_BUMPER_OFFSET = 0.2425
+#: Qolo bumper radius r_b [m] and bumper-centre offset l from the axle [m] (SPEC §1; defined
+#: once in :mod:`jaxslide_runtime.qolo`, which the robot's runtime reads too).
+QOLO_BUMPER_RADIUS = qolo.BUMPER_RADIUS
+QOLO_BUMPER_OFFSET = qolo.BUMPER_OFFSET
 
 
 @pytree_dataclass
@@ -64,7 +67,7 @@ def jacobian_inverse(gamma, geometry: BumperGeometry):
     cx, cy = c[..., 0], c[..., 1]
     # c_x = l + r_b cos γ > 0 for |γ| < acos(-l / r_b) ≈ 137°, which contains the arc; the
     # floor keeps the inverse finite for a corrupted γ instead of emitting inf.
-    cx = jnp.maximum(cx, 0.05 * geometry.offset)
+    cx = jnp.maximum(cx, qolo.CX_FLOOR_FRACTION * geometry.offset)
     one, zero = jnp.ones_like(cx), jnp.zeros_like(cx)
     return jnp.stack([jnp.stack([one, cy / cx], -1), jnp.stack([zero, 1.0 / cx], -1)], -2)
 

@@ -7,7 +7,7 @@ parser (:mod:`jaxslide.config`), the dataclasses' own checks (``SimConfig``,
 changes everywhere. A field holding a list or a ``[low, high]`` pair has the range of each of
 its entries.
 
-This module imports nothing from jaxslide, so that the simulator's dataclasses can check
+This module imports nothing from jaxslide (only the robot runtime's constants), so that the simulator's dataclasses can check
 against it without importing the parser (which imports them). Choice lists are not here:
 each is the key set of the code that dispatches on it (``CONTROLLERS``, ``MODES``,
 ``ESTIMATORS``, ``BEHAVIOURS``, ...) or sits beside its config dataclass in
@@ -18,6 +18,8 @@ from __future__ import annotations
 
 import math
 from typing import NamedTuple
+
+from jaxslide_runtime import qolo
 
 
 class Range(NamedTuple):
@@ -43,15 +45,8 @@ CONTROLLER = {
 #: [controller.gains]: the tunable range of each sliding-DS gain (SPEC §4), used by config
 #: validation and as the tuner's and the sensitivity study's bounds. (lo, hi) pairs, all
 #: floats. On top of these: F_r ≤ F_a ≤ F_n (:func:`jaxslide.config.check_gains`).
-GAIN_RANGES = {
-    "virtual_mass": (0.2, 20.0),
-    "tangential_damping": (0.0, 10.0),
-    "normal_damping": (0.0, 10.0),
-    "force_limit": (10.0, 65.0),
-    "activation_force": (5.0, 40.0),
-    "max_contact_speed": (0.1, 1.0),
-    "release_force": (0.0, 40.0),
-}
+#: Defined in :mod:`jaxslide_runtime.qolo`, whose loader checks exported gains against them.
+GAIN_RANGES = qolo.GAIN_RANGES
 
 #: [scenarios] (``ScenarioConfig``).
 SCENARIOS = {

@@ -43,21 +43,17 @@ from typing import NamedTuple
 
 import numpy as np
 
+from jaxslide_runtime import qolo
+
 CONTROLLERS = ("sliding_ds", "freeze", "none", "admittance")
 SPEED_BOUNDS = ("output", "input")
 
-#: Control period of Qolo's loop, T_s [s] (200 Hz).
-CONTROL_PERIOD = 1.0 / 200.0
-
-#: Qolo bumper radius r_b [m] and bumper-centre offset l from the axle [m] (SPEC §1).
-QOLO_BUMPER_RADIUS = 0.33
-QOLO_BUMPER_OFFSET = 0.2425
-
-#: Below this force magnitude A = √(F_xS² + F_yS²) [N] the contact location is undefined.
-LOCATION_FORCE_THRESHOLD = 1e-3
-
-#: The Jacobian inverse uses c_x ≥ this fraction of the bumper offset l (as the JAX code does).
-_CX_FLOOR_FRACTION = 0.05
+#: Qolo's constants (:mod:`jaxslide_runtime.qolo`, shared with the JAX package) under the
+#: names this module has always exported.
+CONTROL_PERIOD = qolo.CONTROL_PERIOD
+QOLO_BUMPER_RADIUS = qolo.BUMPER_RADIUS
+QOLO_BUMPER_OFFSET = qolo.BUMPER_OFFSET
+LOCATION_FORCE_THRESHOLD = qolo.LOCATION_FORCE_THRESHOLD
 
 
 # ---------------------------------------------------------------------------------------------
@@ -105,13 +101,13 @@ class SlidingDSGains:
     ranges are enforced where configs are loaded, as in the JAX package.
     """
 
-    virtual_mass: float = 2.0
-    tangential_damping: float = 0.0
-    normal_damping: float = 0.5
-    force_limit: float = 45.0
-    activation_force: float = 15.0
-    max_contact_speed: float = 0.5
-    release_force: float = 10.0
+    virtual_mass: float = qolo.PAPER_GAINS["virtual_mass"]
+    tangential_damping: float = qolo.PAPER_GAINS["tangential_damping"]
+    normal_damping: float = qolo.PAPER_GAINS["normal_damping"]
+    force_limit: float = qolo.PAPER_GAINS["force_limit"]
+    activation_force: float = qolo.PAPER_GAINS["activation_force"]
+    max_contact_speed: float = qolo.PAPER_GAINS["max_contact_speed"]
+    release_force: float = qolo.PAPER_GAINS["release_force"]
 
     def __post_init__(self):
         _check("sliding.virtual_mass", self.virtual_mass, 0.0, lo_open=True)
@@ -128,8 +124,8 @@ class AdmittanceGains:
     mass: M_a [kg];  damping: D_a [N·s/m]. The set-point is the sliding gains' F_n.
     """
 
-    mass: float = 10.0
-    damping: float = 150.0
+    mass: float = qolo.ADMITTANCE_MASS
+    damping: float = qolo.ADMITTANCE_DAMPING
 
     def __post_init__(self):
         _check("admittance.mass", self.mass, 0.0, lo_open=True)
@@ -145,11 +141,11 @@ class RobotLimits:
     max_acceleration: |v̇| bound [m/s²];  max_angular_acceleration: |ω̇| bound [rad/s²]
     """
 
-    min_speed: float = -0.7
-    max_speed: float = 1.5
-    max_turn_rate: float = 4.124 / 3.5
-    max_acceleration: float = 2.0
-    max_angular_acceleration: float = 7.35
+    min_speed: float = qolo.MIN_SPEED
+    max_speed: float = qolo.MAX_SPEED
+    max_turn_rate: float = qolo.MAX_TURN_RATE
+    max_acceleration: float = qolo.MAX_ACCELERATION
+    max_angular_acceleration: float = qolo.MAX_ANGULAR_ACCELERATION
 
     def __post_init__(self):
         _check("limits.min_speed", self.min_speed, hi=0.0)
@@ -244,10 +240,10 @@ def jacobian_inverse(gamma: float, geometry: BumperGeometry) -> np.ndarray:
     """J⁻¹ = [[1, c_y / c_x], [0, 1 / c_x]] (SPEC §3): [v, ω]ᵀ = J⁻¹ ξ̇ → (2, 2).
 
     c_x = l + r_b cos γ > 0 for |γ| < acos(-l / r_b) ≈ 137°, which contains the bumper arc; the
-    floor c_x ≥ 0.05 l keeps the inverse finite for a corrupted γ instead of emitting inf.
+    floor c_x ≥ 0.05 l (``qolo.CX_FLOOR_FRACTION``) keeps the inverse finite for a corrupted γ instead of emitting inf.
     """
     cx, cy = contact_point(gamma, geometry)
-    cx = max(cx, _CX_FLOOR_FRACTION * geometry.offset)
+    cx = max(cx, qolo.CX_FLOOR_FRACTION * geometry.offset)
     return np.array([[1.0, cy / cx], [0.0, 1.0 / cx]])
 
 

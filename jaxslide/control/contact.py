@@ -21,11 +21,13 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 from jax import lax
+from jaxslide_runtime import qolo
 
 from jaxslide.geometry import BumperGeometry
 
-#: Below this force magnitude A = √(F_xS² + F_yS²) [N] the contact location is undefined.
-LOCATION_FORCE_THRESHOLD = 1e-3
+#: Below this force magnitude A = √(F_xS² + F_yS²) [N] the contact location is undefined
+#: (:mod:`jaxslide_runtime.qolo`, shared with the robot's runtime).
+LOCATION_FORCE_THRESHOLD = qolo.LOCATION_FORCE_THRESHOLD
 
 _ACOS_EDGE = 1e-6  # for |c/A| ≥ 1 - this, the gradient of acos (which diverges at ±1) is 0.
 

@@ -21,6 +21,7 @@ normal force error along the contact normal, no sliding).
 from __future__ import annotations
 
 import jax.numpy as jnp
+from jaxslide_runtime import qolo
 
 from jaxslide.control import smooth
 from jaxslide.control.contact import estimate_contact
@@ -37,8 +38,8 @@ from jaxslide.ranges import GAIN_RANGES  # noqa: F401  (the gains' SPEC §4 rang
 CONTROLLERS = ("sliding_ds", "freeze", "none", "admittance")
 SPEED_BOUNDS = ("output", "input")
 
-#: Control period of Qolo's loop, T_s [s] (200 Hz).
-CONTROL_PERIOD = 1.0 / 200.0
+#: Control period of Qolo's loop, T_s [s] (200 Hz; :mod:`jaxslide_runtime.qolo`).
+CONTROL_PERIOD = qolo.CONTROL_PERIOD
 
 #: Width of the smooth surrogates at temperature 1, per quantity.
 FORCE_WIDTH = 1.0  # [N]
@@ -63,13 +64,13 @@ class SlidingDSGains:
     (:func:`jaxslide.config.check_gains`), not here.
     """
 
-    virtual_mass: float = 2.0
-    tangential_damping: float = 0.0
-    normal_damping: float = 0.5
-    force_limit: float = 45.0
-    activation_force: float = 15.0
-    max_contact_speed: float = 0.5
-    release_force: float = 10.0
+    virtual_mass: float = qolo.PAPER_GAINS["virtual_mass"]
+    tangential_damping: float = qolo.PAPER_GAINS["tangential_damping"]
+    normal_damping: float = qolo.PAPER_GAINS["normal_damping"]
+    force_limit: float = qolo.PAPER_GAINS["force_limit"]
+    activation_force: float = qolo.PAPER_GAINS["activation_force"]
+    max_contact_speed: float = qolo.PAPER_GAINS["max_contact_speed"]
+    release_force: float = qolo.PAPER_GAINS["release_force"]
 
 
 @pytree_dataclass
@@ -79,8 +80,8 @@ class AdmittanceGains:
     mass: () M_a [kg];  damping: () D_a [N·s/m]. The set-point is the sliding gains' F_n.
     """
 
-    mass: float = 10.0
-    damping: float = 150.0
+    mass: float = qolo.ADMITTANCE_MASS
+    damping: float = qolo.ADMITTANCE_DAMPING
 
 
 @pytree_dataclass
@@ -92,11 +93,11 @@ class RobotLimits:
     max_acceleration: () |v̇| bound [m/s²];  max_angular_acceleration: () |ω̇| bound [rad/s²]
     """
 
-    min_speed: float = -0.7
-    max_speed: float = 1.5
-    max_turn_rate: float = 4.124 / 3.5
-    max_acceleration: float = 2.0
-    max_angular_acceleration: float = 7.35
+    min_speed: float = qolo.MIN_SPEED
+    max_speed: float = qolo.MAX_SPEED
+    max_turn_rate: float = qolo.MAX_TURN_RATE
+    max_acceleration: float = qolo.MAX_ACCELERATION
+    max_angular_acceleration: float = qolo.MAX_ANGULAR_ACCELERATION
 
 
 @pytree_dataclass

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 import numpy as np
+from jaxslide_runtime import qolo
 
 from jaxslide.control.sliding_ds import GAIN_RANGES, SlidingDSGains
 
@@ -42,9 +43,7 @@ FORCE_MARGIN = 5.0
 #: Gains on a logarithmic scale between their bounds (both > 0).
 LOG_SCALED = ("virtual_mass",)
 #: Units of the sliding-DS gains (SPEC §4), for tables and plots.
-GAIN_UNITS = {"virtual_mass": "kg", "tangential_damping": "kg/s", "normal_damping": "kg/s",
-              "force_limit": "N", "activation_force": "N", "max_contact_speed": "m/s",
-              "release_force": "N"}
+GAIN_UNITS = qolo.GAIN_UNITS
 
 
 def check_tuned(names) -> tuple[str, ...]:
