@@ -412,7 +412,33 @@ def build_parser() -> argparse.ArgumentParser:
     _add_estimator_parser(sub)
     _add_tune_parser(sub)
     _add_sensitivity_parser(sub)
+    _add_export_parser(sub)
     return parser
+
+
+def _export(args) -> int:
+    from jaxslide.export import export
+
+    export(args.gains, args.out, estimator=args.estimator, tflite=args.tflite)
+    return 0
+
+
+def _add_export_parser(sub) -> None:
+    ex = sub.add_parser(
+        "export", help="write a tuned controller as one bundle file for the robot's runtime",
+        description="Write the gains of a tuning run (RUN/gains.json, with RUN/config.json and "
+                    "RUN/report.json for the controller settings and the provenance) and an "
+                    "estimator as one versioned bundle (.npz with a JSON manifest and a SHA-256) "
+                    "that 'jaxslide-runtime run --bundle FILE' loads and checks.")
+    ex.add_argument("--gains", required=True, help="a tuning run's gains.json")
+    what = ex.add_mutually_exclusive_group()
+    what.add_argument("--estimator", metavar="ideal|raw|FILE.npz",
+                      help="the estimator: ideal or raw (the sensor's own reading) or LSTM "
+                           "weights (default: the tuning run's, if ideal or raw)")
+    what.add_argument("--tflite", metavar="FILE",
+                      help="the paper's published LSTM (.tflite), imported into the bundle")
+    ex.add_argument("--out", required=True, help="the bundle file to write")
+    ex.set_defaults(func=_export, out_is_file=True)
 
 
 class OutputError(ValueError):

@@ -85,6 +85,14 @@ class LSTMEstimator:
         self.arrays = load_lstm_arrays(path)
         self.window = np.zeros((WINDOW, CHANNELS))
 
+    @classmethod
+    def from_arrays(cls, arrays: dict[str, np.ndarray]) -> "LSTMEstimator":
+        """An estimator from already-checked weights (an export bundle's)."""
+        self = cls.__new__(cls)
+        self.arrays = {k: np.asarray(v, np.float64) for k, v in arrays.items()}
+        self.window = np.zeros((WINDOW, CHANNELS))
+        return self
+
     def reset(self) -> None:
         self.window[:] = 0.0
 
