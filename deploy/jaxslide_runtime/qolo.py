@@ -113,3 +113,34 @@ GAIN_UNITS = {"virtual_mass": "kg", "tangential_damping": "kg/s", "normal_dampin
 #: Admittance baseline defaults: M_a [kg], D_a [N·s/m].
 ADMITTANCE_MASS = 10.0
 ADMITTANCE_DAMPING = 150.0
+
+# ---------------------------------------------------------------------------------------------
+# The DAC boards and their wiring (SPEC §10). Source: the public Qolo control code,
+# github.com/DrDiegoPaez/qolo_ros at commit 6d11288 (2023-01-13):
+# qolo_package/src/qolo_control_node.py (transformTo_Lowevel, write_DA, exit, enable_mbed, the
+# emergency branch of the main loop) and qolo_package/src/ADDA/{ADDA,DAC8532}.py (two Waveshare
+# High-Precision AD/DA boards, each with a TI DAC8532, on one SPI bus).
+# ---------------------------------------------------------------------------------------------
+
+#: The four DAC outputs, indexed by the channel number of the code's ``ADDA.SetChannel(k, mV)``:
+#: k = 0, 1 are outputs A, B of board 0; k = 2, 3 are outputs A, B of board 1.
+DAC_CHANNELS = ("left_speed", "right_speed", "left_direction", "right_direction")
+#: A speed channel at zero speed [mV] (``ZERO_LW = ZERO_RW = 0``; earlier revisions drove a
+#: bipolar speed around 2590 mV, without direction channels).
+DAC_SPEED_ZERO_MV = 0.0
+#: A direction channel: forward (the code's ``else`` branch: the wheel's command ≥ 0), reverse
+#: (command < 0), and off (what ``exit`` and the emergency branch write: the drive disabled).
+DAC_DIRECTION_FORWARD_MV = 5000.0
+DAC_DIRECTION_REVERSE_MV = 2500.0
+DAC_DIRECTION_OFF_MV = 0.0
+#: DAC8532 reference [mV] and largest 16-bit code: code = int(mV · 65535 / 5000) (truncated).
+DAC_VREF_MV = 5000.0
+DAC_CODE_MAX = 65535
+#: The SPI bus of the DAC boards: spidev bus 1, device 0, mode 1 (CPOL 0, CPHA 1: the DAC8532
+#: latches on the falling clock edge), 20 kHz in the code. The code selects each board's DAC
+#: with a GPIO (mraa header pins 16 and 32), not with the bus's own chip select.
+DAC_SPI_BUS = 1
+DAC_SPI_DEVICE = 0
+DAC_SPI_MODE = 1
+DAC_SPI_MAX_SPEED_HZ = 20_000
+DAC_CHIP_SELECT_PINS = (16, 32)
