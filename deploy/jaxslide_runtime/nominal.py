@@ -27,11 +27,18 @@ from jaxslide_runtime import qolo
 _ZERO = (0.0, 0.0)
 
 
+def _as_float(source: str, field: str, value, unit: str) -> float:
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{source}: {field} = {value!r} is not a number [{unit}]") from None
+
+
 def _check_range(source: str, field: str, value: float, low: float, high: float,
                  unit: str) -> float:
     """``value`` as a float if finite and in [low, high]; ``ValueError`` naming the field,
     the value and the range otherwise."""
-    value = float(value)
+    value = _as_float(source, field, value, unit)
     if not (math.isfinite(value) and low <= value <= high):
         raise ValueError(f"{source}: {field} = {value!r} {unit} is outside "
                          f"[{low:g}, {high:g}] {unit}")
@@ -39,7 +46,7 @@ def _check_range(source: str, field: str, value: float, low: float, high: float,
 
 
 def _check_positive(source: str, field: str, value: float, unit: str) -> float:
-    value = float(value)
+    value = _as_float(source, field, value, unit)
     if not (math.isfinite(value) and value > 0.0):
         raise ValueError(f"{source}: {field} = {value!r} {unit} must be finite and positive")
     return value

@@ -49,6 +49,7 @@ def test_constant_command():
     (0.5, 1.5, "angular", r"1\.5 rad/s is outside \[-1\.17829, 1\.17829\] rad/s"),
     (math.nan, 0.0, "linear", "nan"),
     (0.0, -math.inf, "angular", "-inf"),
+    ("fast", 0.0, "linear", "'fast' is not a number"),
 ])
 def test_constant_command_out_of_limits_names_field_value_and_range(linear, angular, field,
                                                                     shown):
