@@ -267,9 +267,41 @@ class ContactEstimate(NamedTuple):
     consistent: bool
 
 
+_TWO_PI = 2.0 * math.pi
+
+
 def wrap_angle(angle: float) -> float:
-    """Wrap to (-π, π] (the floor-modulo form of the JAX code, so both land on the same side)."""
-    return math.pi - float(np.mod(math.pi - angle, 2.0 * math.pi))
+    """Wrap to (-π, π] (the floor-modulo form of the JAX code, so both land on the same side).
+
+    Python's float ``%`` is the same floor modulo as ``np.mod`` (``fmod``, then shifted by the
+    divisor where the signs differ), bit for bit, at a fraction of a NumPy call's cost.
+    """
+    return float(math.pi - (math.pi - angle) % _TWO_PI)
+
+
+def _wrench_fx_fy_mz(wrench) -> tuple[float, float, float, list[float]]:
+    """(F_xS, F_yS, M_zS) of a (3,) wrench or a (6,) raw sample, and all its values (floats)."""
+    wrench = np.asarray(wrench, dtype=np.float64)
+    values = wrench.tolist()
+    if wrench.shape[-1] == 6:
+        return values[0], values[1], values[5], values
+    return values[0], values[1], values[2], values
+
+
+def _contact(a: float, b: float, moment: float, radius: float,
+             force_threshold: float) -> tuple[float, float, bool, bool]:
+    """:func:`estimate_contact` on Python floats: (γ, F_mag, valid, consistent)."""
+    c = moment / radius
+    sq = a * a + b * b
+    valid = sq > force_threshold * force_threshold
+    consistent = sq >= c * c
+    if valid:
+        ratio = min(max(c / math.sqrt(sq), -1.0), 1.0)
+        gamma = wrap_angle(math.acos(ratio) - math.atan2(b, a))
+    else:
+        gamma = 0.0
+    magnitude = a * math.sin(gamma) + b * math.cos(gamma)
+    return gamma, magnitude, bool(valid), bool(consistent)
 
 
 def estimate_contact(wrench, geometry: BumperGeometry,
@@ -287,35 +319,54 @@ def estimate_contact(wrench, geometry: BumperGeometry,
     reference code's real part of the same expression, i.e. acos(clip(c / A, -1, 1)); flagged
     ``consistent=False``. Zero force (A ≤ force_threshold): γ = 0 and ``valid=False``, never NaN.
     """
-    wrench = np.asarray(wrench, dtype=np.float64)
-    if wrench.shape[-1] == 6:
-        wrench = wrench[[0, 1, 5]]
-    a, b = float(wrench[0]), float(wrench[1])
-    c = float(wrench[2]) / geometry.radius
-    sq = a * a + b * b
-    valid = sq > force_threshold * force_threshold
-    consistent = sq >= c * c
-    if valid:
-        ratio = min(max(c / math.sqrt(sq), -1.0), 1.0)
-        gamma = wrap_angle(math.acos(ratio) - math.atan2(b, a))
-    else:
-        gamma = 0.0
-    magnitude = a * math.sin(gamma) + b * math.cos(gamma)
-    return ContactEstimate(gamma, magnitude, bool(valid), bool(consistent))
+    a, b, moment, _ = _wrench_fx_fy_mz(wrench)
+    return ContactEstimate(*_contact(a, b, moment, geometry.radius, force_threshold))
 
 
 # ---------------------------------------------------------------------------------------------
 # The sliding DS law (SPEC §4)
+#
+# The hot path works on Python floats with the 2 x 2 algebra written out: a NumPy call on a
+# (2,) array costs about as much as the whole law in floats. Each written-out product is the
+# one NumPy computed (J ξ = (ξ_0 - c_y ξ_1, c_x ξ_1), J⁻¹ ξ = (ξ_0 + (c_y / c_x) ξ_1, ξ_1 / c_x)
+# with 1 · x and 0 · x dropped, which are exact), every comparison and min / max is the same
+# one in the same order, and overflow gives inf / NaN as NumPy under ``errstate(all="ignore")``
+# did (Python float arithmetic never raises on overflow), so the fault checks see the same
+# values.
 # ---------------------------------------------------------------------------------------------
 
 
-def _bound_speed(xi: np.ndarray, max_speed: float) -> np.ndarray:
-    """ξ · ξ_max / max(|ξ|, ξ_max): scales ξ (2,) [m/s] down to norm ξ_max if it is longer.
+def _bound(x0: float, x1: float, max_speed: float) -> tuple[float, float]:
+    """ξ · ξ_max / max(|ξ|, ξ_max) on floats: ξ scaled down to norm ξ_max if it is longer.
 
     ξ_max > 0, so this is defined at ξ = 0 without the JAX code's safe-norm guard (which only
     exists to keep the gradient finite there).
     """
-    return xi * (max_speed / max(math.hypot(xi[0], xi[1]), max_speed))
+    scale = max_speed / max(math.hypot(x0, x1), max_speed)
+    return x0 * scale, x1 * scale
+
+
+def _sliding_xi(gains: SlidingDSGains, cos_g: float, sin_g: float, contact_force: float,
+                xn0: float, xn1: float, xp0: float, xp1: float, time_step: float,
+                speed_bound: str) -> tuple[float, float]:
+    """:func:`sliding_ds_velocity` on floats: n = (cos γ, sin γ), t = (-sin γ, cos γ)."""
+    t0, t1 = -sin_g, cos_g
+    if speed_bound == "input":
+        xn0, xn1 = _bound(xn0, xn1, gains.max_contact_speed)
+    kt = gains.tangential_damping * (t0 * xp0 + t1 * xp1)
+    kn = gains.normal_damping * (cos_g * xp0 + sin_g * xp1)
+    k = time_step / gains.virtual_mass
+    f = gains.force_limit - contact_force
+    x0 = k * (f * cos_g - (kt * t0 + kn * cos_g))
+    x1 = k * (f * sin_g - (kt * t1 + kn * sin_g))
+    tn = t0 * xn0 + t1 * xn1
+    x0, x1 = x0 + tn * t0, x1 + tn * t1
+    # Release: max(-⟨n, ξ̇_u⟩, 0), the same hard ramp as the JAX exact mode.
+    release = max(-(cos_g * xn0 + sin_g * xn1), 0.0)
+    x0, x1 = x0 - release * cos_g, x1 - release * sin_g
+    if speed_bound == "output":
+        x0, x1 = _bound(x0, x1, gains.max_contact_speed)
+    return x0, x1
 
 
 def sliding_ds_velocity(gains: SlidingDSGains, gamma: float, contact_force: float,
@@ -333,18 +384,23 @@ def sliding_ds_velocity(gains: SlidingDSGains, gamma: float, contact_force: floa
     The speed bound ξ_max acts on the output (default, the public code) or on ξ̇_u ("input", the
     paper's wording).
     """
-    n, t = contact_normal(gamma), contact_tangent(gamma)
-    if speed_bound == "input":
-        xi_nominal = _bound_speed(xi_nominal, gains.max_contact_speed)
-    damping = (gains.tangential_damping * float(t @ xi_previous) * t
-               + gains.normal_damping * float(n @ xi_previous) * n)
-    xi = (time_step / gains.virtual_mass) * ((gains.force_limit - contact_force) * n - damping)
-    xi = xi + float(t @ xi_nominal) * t
-    # Release: max(-⟨n, ξ̇_u⟩, 0), the same hard ramp as the JAX exact mode.
-    xi = xi - max(-float(n @ xi_nominal), 0.0) * n
-    if speed_bound == "output":
-        xi = _bound_speed(xi, gains.max_contact_speed)
-    return xi
+    xn0, xn1 = np.asarray(xi_nominal, dtype=np.float64).reshape(2).tolist()
+    xp0, xp1 = np.asarray(xi_previous, dtype=np.float64).reshape(2).tolist()
+    return np.array(_sliding_xi(gains, math.cos(gamma), math.sin(gamma), contact_force,
+                                xn0, xn1, xp0, xp1, time_step, speed_bound))
+
+
+def _limits(v: float, w: float, v_prev: float, w_prev: float, limits: RobotLimits,
+            time_step: float) -> tuple[float, float]:
+    """:func:`apply_limits` on floats."""
+    dv_max = limits.max_acceleration * time_step
+    dw_max = limits.max_angular_acceleration * time_step
+    v_prev = min(max(v_prev, limits.min_speed), limits.max_speed)
+    w_prev = min(max(w_prev, -limits.max_turn_rate), limits.max_turn_rate)
+    v = min(max(v, limits.min_speed), limits.max_speed)
+    w = min(max(w, -limits.max_turn_rate), limits.max_turn_rate)
+    return (v_prev + min(max(v - v_prev, -dv_max), dv_max),
+            w_prev + min(max(w - w_prev, -dw_max), dw_max))
 
 
 def apply_limits(command: np.ndarray, previous: np.ndarray, limits: RobotLimits,
@@ -357,15 +413,8 @@ def apply_limits(command: np.ndarray, previous: np.ndarray, limits: RobotLimits,
     or the state was corrupted), so the output is in range and within max_acceleration · T_s
     and max_angular_acceleration · T_s of the clamped previous command — as in the JAX code.
     """
-    dv_max = limits.max_acceleration * time_step
-    dw_max = limits.max_angular_acceleration * time_step
-    v_prev = min(max(previous[0], limits.min_speed), limits.max_speed)
-    w_prev = min(max(previous[1], -limits.max_turn_rate), limits.max_turn_rate)
-    v = min(max(command[0], limits.min_speed), limits.max_speed)
-    w = min(max(command[1], -limits.max_turn_rate), limits.max_turn_rate)
-    v = v_prev + min(max(v - v_prev, -dv_max), dv_max)
-    w = w_prev + min(max(w - w_prev, -dw_max), dw_max)
-    return np.array([v, w])
+    return np.array(_limits(float(command[0]), float(command[1]), float(previous[0]),
+                            float(previous[1]), limits, time_step))
 
 
 def safe_command(previous, limits: RobotLimits, time_step: float) -> np.ndarray:
@@ -378,8 +427,18 @@ def safe_command(previous, limits: RobotLimits, time_step: float) -> np.ndarray:
     return apply_limits(np.zeros(2), previous, limits, time_step)
 
 
-def _all_finite(*arrays) -> bool:
-    return all(bool(np.all(np.isfinite(x))) for x in arrays)
+def _pair(x) -> list[float]:
+    """A (2,) array-like as two Python floats (a (2,) float64 array without a copy)."""
+    return np.asarray(x, dtype=np.float64).reshape(2).tolist()
+
+
+def _fail(params: ControllerParams, state: ControllerState):
+    """The safe command, latches and admittance state kept, ``fault`` set."""
+    previous = np.asarray(state.command, dtype=np.float64).reshape(2)
+    command = safe_command(previous, params.limits, params.time_step)
+    normal_speed = state.normal_speed if math.isfinite(state.normal_speed) else 0.0
+    return dataclasses.replace(state, command=command, normal_speed=normal_speed,
+                               fault=True), command.copy()
 
 
 def controller_step(params: ControllerParams, state: ControllerState, wrench, nominal,
@@ -398,68 +457,66 @@ def controller_step(params: ControllerParams, state: ControllerState, wrench, no
     This is a runtime-only behaviour; the JAX controller does not define one.
     """
     g, geometry, ts = params.sliding, params.geometry, params.time_step
-    wrench = np.asarray(wrench, dtype=np.float64)
-    nominal = np.asarray(nominal, dtype=np.float64).reshape(2)
-    obstacle_velocity = (np.zeros(2) if obstacle_velocity is None
-                         else np.asarray(obstacle_velocity, dtype=np.float64).reshape(2))
-    previous = np.asarray(state.command, dtype=np.float64).reshape(2)
+    a, b, moment, values = _wrench_fx_fy_mz(wrench)
+    u0, u1 = _pair(nominal)
+    o0, o1 = (0.0, 0.0) if obstacle_velocity is None else _pair(obstacle_velocity)
+    p0, p1 = _pair(state.command)
+    isfinite = math.isfinite
+    if not (all(map(isfinite, values)) and isfinite(u0) and isfinite(u1) and isfinite(o0)
+            and isfinite(o1) and isfinite(p0) and isfinite(p1)
+            and isfinite(state.normal_speed)):
+        return _fail(params, state)
 
-    def fail():
-        command = safe_command(previous, params.limits, ts)
-        normal_speed = state.normal_speed if math.isfinite(state.normal_speed) else 0.0
-        return dataclasses.replace(state, command=command, normal_speed=normal_speed,
-                                   fault=True), command.copy()
+    gamma, magnitude, valid, _ = _contact(a, b, moment, geometry.radius,
+                                          LOCATION_FORCE_THRESHOLD)
+    contact_force = magnitude if valid else 0.0
+    if not (isfinite(gamma) and isfinite(contact_force)):
+        return _fail(params, state)  # a finite wrench so large that the estimate overflowed
+    # Strict comparisons, as the JAX exact mode's step(F_c - F_a) = H(F_c - F_a > 0).
+    switch_on = contact_force > g.activation_force
+    if params.hysteresis:
+        active = switch_on or (bool(state.active) and contact_force > g.release_force)
+    else:
+        active = switch_on
 
-    if not _all_finite(wrench, nominal, obstacle_velocity, previous, state.normal_speed):
-        return fail()
+    # J(γ) and J⁻¹(γ) (:func:`jacobian`, :func:`jacobian_inverse`) written out.
+    cos_g, sin_g = math.cos(gamma), math.sin(gamma)
+    cx = geometry.offset + geometry.radius * cos_g
+    cy = geometry.radius * sin_g
+    cx_safe = max(cx, qolo.CX_FLOOR_FRACTION * geometry.offset)
+    cy_over_cx, one_over_cx = cy / cx_safe, 1.0 / cx_safe
+    xn0, xn1 = (u0 - cy * u1) - o0, cx * u1 - o1  # ξ̇_u = J [v_u, ω_u]ᵀ - v_o
+    frozen, normal_speed = bool(state.frozen), float(state.normal_speed)
 
-    with np.errstate(all="ignore"):  # an overflow is caught below, not raised
-        estimate = estimate_contact(wrench, geometry)
-        contact_force = estimate.force_magnitude if estimate.valid else 0.0
-        gamma = estimate.contact_angle
-        if not (math.isfinite(gamma) and math.isfinite(contact_force)):
-            return fail()  # a finite wrench so large that the estimate overflowed
-        # Strict comparisons, as the JAX exact mode's step(F_c - F_a) = H(F_c - F_a > 0).
-        switch_on = contact_force > g.activation_force
-        if params.hysteresis:
-            active = switch_on or (bool(state.active) and contact_force > g.release_force)
+    kind = params.kind
+    v, w = u0, u1
+    if kind == "sliding_ds":
+        if active:
+            xp0, xp1 = (p0 - cy * p1) - o0, cx * p1 - o1
+            x0, x1 = _sliding_xi(g, cos_g, sin_g, contact_force, xn0, xn1, xp0, xp1, ts,
+                                 params.speed_bound)
+            x0, x1 = x0 + o0, x1 + o1
+            v, w = x0 + cy_over_cx * x1, one_over_cx * x1
+    elif kind == "freeze":
+        # Stop and stay stopped once a contact exceeds F_a (no hysteresis: it never unlatches).
+        frozen = frozen or switch_on
+        if frozen:
+            v, w = 0.0, 0.0
+    elif kind == "admittance":
+        if active:
+            adm = params.admittance
+            normal_speed = normal_speed + (ts / adm.mass) * (
+                g.force_limit - contact_force - adm.damping * normal_speed)
+            x0, x1 = normal_speed * cos_g + o0, normal_speed * sin_g + o1
+            v, w = x0 + cy_over_cx * x1, one_over_cx * x1
         else:
-            active = switch_on
+            # Bumpless transfer: outside contact the state tracks the nominal normal speed.
+            normal_speed = cos_g * xn0 + sin_g * xn1
 
-        J, J_inv = jacobian(gamma, geometry), jacobian_inverse(gamma, geometry)
-        xi_nominal = J @ nominal - obstacle_velocity
-        frozen, normal_speed = bool(state.frozen), float(state.normal_speed)
-
-        if params.kind == "sliding_ds":
-            if active:
-                xi_previous = J @ previous - obstacle_velocity
-                xi = sliding_ds_velocity(g, gamma, contact_force, xi_nominal, xi_previous, ts,
-                                         params.speed_bound)
-                command = J_inv @ (xi + obstacle_velocity)
-            else:
-                command = nominal
-        elif params.kind == "freeze":
-            # Stop and stay stopped once a contact exceeds F_a (no hysteresis: it never unlatches).
-            frozen = frozen or switch_on
-            command = np.zeros(2) if frozen else nominal
-        elif params.kind == "admittance":
-            n = contact_normal(gamma)
-            if active:
-                a = params.admittance
-                normal_speed = normal_speed + (ts / a.mass) * (
-                    g.force_limit - contact_force - a.damping * normal_speed)
-                command = J_inv @ (normal_speed * n + obstacle_velocity)
-            else:
-                # Bumpless transfer: outside contact the state tracks the nominal normal speed.
-                normal_speed = float(n @ xi_nominal)
-                command = nominal
-        else:  # "none"
-            command = nominal
-
-        command = apply_limits(command, previous, params.limits, ts)
-
-    if not (_all_finite(command) and math.isfinite(normal_speed)):
-        return fail()
+    v, w = _limits(v, w, p0, p1, params.limits, ts)
+    if not (isfinite(v) and isfinite(w) and isfinite(normal_speed)):
+        return _fail(params, state)
+    command = np.array((v, w))
     new_state = ControllerState(command=command, active=bool(active), frozen=bool(frozen),
                                 normal_speed=normal_speed, fault=False)
     return new_state, command.copy()
