@@ -392,15 +392,34 @@ def sliding_ds_velocity(gains: SlidingDSGains, gamma: float, contact_force: floa
 
 def _limits(v: float, w: float, v_prev: float, w_prev: float, limits: RobotLimits,
             time_step: float) -> tuple[float, float]:
-    """:func:`apply_limits` on floats."""
-    dv_max = limits.max_acceleration * time_step
-    dw_max = limits.max_angular_acceleration * time_step
-    v_prev = min(max(v_prev, limits.min_speed), limits.max_speed)
-    w_prev = min(max(w_prev, -limits.max_turn_rate), limits.max_turn_rate)
-    v = min(max(v, limits.min_speed), limits.max_speed)
-    w = min(max(w, -limits.max_turn_rate), limits.max_turn_rate)
-    return (v_prev + min(max(v - v_prev, -dv_max), dv_max),
-            w_prev + min(max(w - w_prev, -dw_max), dw_max))
+    """:func:`apply_limits` on floats.
+
+    Each clamp ``min(max(x, lo), hi)`` is written as the two comparisons the builtins make
+    (``max`` keeps its first argument unless the second is greater, ``min`` unless the second
+    is smaller), so the results, NaN included, are those of the builtins.
+    """
+    lo, hi = limits.min_speed, limits.max_speed
+    v_prev = lo if lo > v_prev else v_prev
+    v_prev = hi if hi < v_prev else v_prev
+    v = lo if lo > v else v
+    v = hi if hi < v else v
+    hi = limits.max_turn_rate
+    lo = -hi
+    w_prev = lo if lo > w_prev else w_prev
+    w_prev = hi if hi < w_prev else w_prev
+    w = lo if lo > w else w
+    w = hi if hi < w else w
+    hi = limits.max_acceleration * time_step
+    lo = -hi
+    dv = v - v_prev
+    dv = lo if lo > dv else dv
+    dv = hi if hi < dv else dv
+    hi = limits.max_angular_acceleration * time_step
+    lo = -hi
+    dw = w - w_prev
+    dw = lo if lo > dw else dw
+    dw = hi if hi < dw else dw
+    return v_prev + dv, w_prev + dw
 
 
 def apply_limits(command: np.ndarray, previous: np.ndarray, limits: RobotLimits,
