@@ -221,6 +221,9 @@ class StreamingLSTM:
         z = self._z
         self._sigmoids, self._i, self._f, self._o, self._g = (
             z[:3 * u], z[:u], z[u:2 * u], z[2 * u:3 * u], z[3 * u:])
+        # Constants as arrays of the operands' shapes: a Python scalar costs a conversion
+        # per call, about half the cost of the operation itself at these sizes.
+        self._half = np.full(self._sigmoids.shape, 0.5)
         self._h = self._operand[:u]
         self._x = self._operand[u + 1:]
         # Per ring slot: where the sample goes, it as a column, the chain's [h; 1], h and c.
@@ -232,7 +235,8 @@ class StreamingLSTM:
             buf[-1] = 1.0
             self._stages.append((W, buf, buf[:-1],
                                  None if squash is None else buf[squash],
-                                 None if relu is None else buf[relu]))
+                                 None if relu is None else buf[relu],
+                                 None if relu is None else np.zeros(relu.stop - relu.start)))
         self._head_stages, self._head_out = self._stages[:-1], self._stages[-1][0]
         # The chains of a window of zeros: 5 zero samples fed from a zero state.
         self._next = 0
@@ -263,9 +267,9 @@ class StreamingLSTM:
         z = self._z
         np.dot(self._lstm_w, self._operand, out=z)
         np.tanh(z, out=z)
-        s = self._sigmoids
-        np.multiply(s, 0.5, out=s)
-        np.add(s, 0.5, out=s)
+        s, half = self._sigmoids, self._half
+        np.multiply(s, half, out=s)
+        np.add(s, half, out=s)
         c, h, i = self._cell, self._h, self._i
         np.multiply(c, self._f, out=c)
         np.multiply(i, self._g, out=i)
@@ -274,12 +278,12 @@ class StreamingLSTM:
         np.multiply(h, self._o, out=h)
         # The chain in slot e has now read 6 samples: through the heads, then restart it.
         self._next = e + 1 if e < WINDOW - 1 else 0
-        for W, buf, values, squash, relu in self._head_stages:
+        for W, buf, values, squash, relu, zero in self._head_stages:
             np.dot(y, W, out=values)
             if squash is not None:
                 np.tanh(squash, out=squash)
             if relu is not None:
-                np.maximum(relu, 0.0, out=relu)
+                np.maximum(relu, zero, out=relu)
             y = buf
         out = np.dot(y, self._head_out)
         h_slot.fill(0.0)
@@ -298,6 +302,11 @@ class LSTMEstimator:
         arrays = source if isinstance(source, dict) else load_lstm_arrays(source)
         self._stream = StreamingLSTM(arrays)
         self.arrays = self._stream.arrays
+
+    @classmethod
+    def from_arrays(cls, arrays: dict[str, np.ndarray]) -> "LSTMEstimator":
+        """The estimator of weights already in memory (a bundle's ``lstm``), checked."""
+        return cls(dict(arrays))
 
     @property
     def window(self) -> np.ndarray:
