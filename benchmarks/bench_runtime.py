@@ -131,7 +131,9 @@ def published_or_random_weights() -> tuple[dict[str, np.ndarray], str]:
             reason = result.stderr.strip().splitlines()[-1:] or ["?"]
             print(f"could not import {tflite}: {reason[0]}; random weights", file=sys.stderr)
     rng = np.random.default_rng(0)
-    a = {"input_scale": np.ones(6), "output_scale": np.ones(3),
+    # Output scales of contact size (tens of N): the law acts on the estimate (its costlier
+    # branch); the report gives how often.
+    a = {"input_scale": np.full(6, 50.0), "output_scale": np.array([25.0, 25.0, 5.0]),
          "lstm/kernel": rng.normal(0, 0.3, (6, 48)),
          "lstm/recurrent_kernel": rng.normal(0, 0.3, (12, 48)), "lstm/bias": np.zeros(48)}
     for head, widths in HEAD_WIDTHS.items():

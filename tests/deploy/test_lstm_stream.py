@@ -213,3 +213,18 @@ def test_published_stream_matches_litert(published_arrays):
         interpreter.invoke()
         ref[k] = [interpreter.get_tensor(i).reshape(()) for i in order]
     assert np.max(np.abs(out - ref) / np.maximum(np.abs(ref), 1.0)) <= LITERT_RTOL
+
+
+def test_a_non_finite_sample_spoils_only_its_six_windows():
+    """As with the window: the estimates whose window holds the NaN are NaN, and the stream
+    recovers, exactly as the reference, once it has left the window."""
+    rng = np.random.default_rng(10)
+    arrays = random_arrays(rng)
+    samples = sample_stream(rng, 60)
+    samples[20, 3] = np.nan
+    out = run_stream(StreamingLSTM(arrays), samples)
+    spoiled = np.zeros(len(samples), bool)
+    spoiled[20:20 + WINDOW] = True
+    assert np.all(np.isnan(out[spoiled])) and np.all(np.isfinite(out[~spoiled]))
+    reference = lstm_forward(arrays, padded_windows(samples))
+    assert relative_gap(out[~spoiled], reference[~spoiled]) <= STREAM_RTOL
