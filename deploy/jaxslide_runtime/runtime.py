@@ -228,11 +228,16 @@ class Runtime:
             now = None
         if wrench is None or nom is None or now is None:
             return self._safe(RuntimeFault.BAD_SHAPE)
-        if not (np.all(np.isfinite(wrench)) and np.all(np.isfinite(nom)) and math.isfinite(now)):
-            return self._safe(RuntimeFault.NONFINITE_INPUT)
-        if (np.any(np.abs(wrench[:3]) > ABSURD_FORCE) or np.any(np.abs(wrench[3:]) > ABSURD_MOMENT)
-                or abs(nom[0]) > ABSURD_NOMINAL_SPEED or abs(nom[1]) > ABSURD_NOMINAL_TURN_RATE):
-            return self._safe(RuntimeFault.ABSURD_INPUT)
+        fx, fy, fz, mx, my, mz = wrench.tolist()
+        v, w = nom.tolist()
+        f, m, sv, sw = ABSURD_FORCE, ABSURD_MOMENT, ABSURD_NOMINAL_SPEED, ABSURD_NOMINAL_TURN_RATE
+        # One comparison chain on floats (NaN fails every comparison, so only finite, sane
+        # inputs pass); which check failed is worked out only on the way to the safe command.
+        if not (-f <= fx <= f and -f <= fy <= f and -f <= fz <= f and -m <= mx <= m
+                and -m <= my <= m and -m <= mz <= m and -sv <= v <= sv and -sw <= w <= sw
+                and math.isfinite(now)):
+            finite = all(map(math.isfinite, (fx, fy, fz, mx, my, mz, v, w, now)))
+            return self._safe(RuntimeFault.ABSURD_INPUT if finite else RuntimeFault.NONFINITE_INPUT)
         if now <= self._last_time:
             return self._safe(RuntimeFault.STALE_INPUT)
         if self.offset is None:
