@@ -164,6 +164,7 @@ class LockstepClock:
         self.ended = False
         self._time = math.nan
         self._pending_bytes = 0
+        self._acked = True  # no tick yet
         self._buffer = b""
         self._interrupted = False
         self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
@@ -194,6 +195,7 @@ class LockstepClock:
         seq, t, sensor_bytes, _flags = TICK.unpack_from(self._buffer)
         self._buffer = self._buffer[TICK.size:]
         self.seq, self._time = int(seq), float(t)
+        self._acked = False
         self._pending_bytes += int(sensor_bytes)
         return True
 
@@ -208,12 +210,15 @@ class LockstepClock:
         if math.isnan(self._time) and not self._read_tick():
             return
         while self._time < deadline - self.epsilon and not self.ended:
-            self._send_ack(self.seq)  # a tick without a cycle of its own
+            if not self._acked:
+                self._send_ack(self.seq)  # a tick without a cycle of its own
             if not self._read_tick():
                 break
         self._interrupted = False
 
     def _send_ack(self, seq: int) -> None:
+        if seq == self.seq:
+            self._acked = True
         if self.ended:
             return
         try:

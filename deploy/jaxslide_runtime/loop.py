@@ -511,6 +511,11 @@ class ControlLoop:
             self._last_read_error = f"sensor.read raised {type(error).__name__}: {error}"
             return SensorRead(None, SensorFault.LINK, 0, 0)
 
+    def spin_once(self) -> str | None:
+        """Run one period (wait for its deadline, read, decide, write, log): for tests and for
+        callers that drive the loop themselves. Returns None, or why the loop must exit."""
+        return self._cycle()
+
     def _cycle(self) -> str | None:
         """Wait for the next deadline and run one period. Returns None, or why the loop must
         exit now (a termination signal, the clock ended) before anything was done."""
