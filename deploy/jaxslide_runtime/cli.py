@@ -119,6 +119,16 @@ def wheels_arg(text: str) -> str:
 
 
 def nominal_arg(text: str) -> str:
+    try:
+        return _nominal_arg(text)
+    except argparse.ArgumentTypeError as error:
+        message = str(error)
+        if not message.startswith(repr(text)):
+            message = f"{text!r}: {message}"
+        raise argparse.ArgumentTypeError(message) from None
+
+
+def _nominal_arg(text: str) -> str:
     allowed = ("allowed: constant:V,W [m/s, rad/s], linear-ds:X,Y[,SPEED] [m, m, m/s], "
                "udp:HOST:PORT")
     kind, _, rest = text.partition(":")

@@ -4,6 +4,7 @@ kept in memory), sharing one timeline so a test can check what happened in which
 from __future__ import annotations
 
 import enum
+import os
 from typing import NamedTuple
 
 import numpy as np
@@ -41,8 +42,11 @@ class Calibration(NamedTuple):
 class FakeRuntime:
     """Follows the nominal command within Qolo's limits; NaN input → the safe command."""
 
-    def __init__(self, timeline=None, limits: RobotLimits = RobotLimits(), period=PERIOD):
+    def __init__(self, timeline=None, limits: RobotLimits = RobotLimits(), period=PERIOD,
+                 bundle=None):
         self.limits, self.period = limits, period
+        if bundle is not None:  # the loop reads its period, limits and header from it
+            self.bundle = bundle
         self.command = np.zeros(2)
         self.offset = np.zeros(6)
         self.timeline = timeline if timeline is not None else []
@@ -189,3 +193,36 @@ class Odometry:
         self.updates.append((v, w, dt))
         x, y, th = self.pose
         self.pose = np.array([x + v * np.cos(th) * dt, y + v * np.sin(th) * dt, th + w * dt])
+
+
+class FileWheels:
+    """Wheels that append what they are told to a file, one line each with the caller's pid
+    (the supervisor and the loop process share it across a fork)."""
+
+    def __init__(self, path):
+        self.path = path
+
+    def _append(self, line):
+        with open(self.path, "a", encoding="utf-8") as f:
+            f.write(f"{os.getpid()} {line}\n")
+
+    def write(self, linear, angular):
+        self._append(f"write {linear!r} {angular!r}")
+
+    def disable(self):
+        self._append("disable")
+
+    def close(self):
+        self._append("close")
+
+
+def fake_bundle():
+    """What the loop and `check` read of a Bundle (bundle.py may not be on this branch)."""
+    from types import SimpleNamespace
+
+    from jaxslide_runtime import qolo
+    from jaxslide_runtime.sliding_ds import ControllerParams
+    return SimpleNamespace(params=ControllerParams(), estimator="raw", lstm=None,
+                           loop_rate=qolo.CONTROL_RATE, sensor_frame=qolo.SENSOR_FRAME,
+                           provenance={"jaxslide": "test", "seed": 7}, manifest={},
+                           sha256="5e" * 32)
