@@ -16,8 +16,8 @@ the loop process (which opens the sensor, the nominal source, the clock and the 
 SIGINT, SIGTERM and SIGUSR1 (e-stop) sent to the supervisor are forwarded to the loop. If the
 loop process dies abnormally (killed, crashed), the supervisor writes zero, disables the
 outputs and appends a ``supervisor`` event to the log. Exit codes: 0 ended cleanly, 1 refused
-(bundle, device) or the loop crashed, 2 bad arguments, 3 ended with ERROR latched, 4 the
-sensor could not be configured, 130 / 143 SIGINT / SIGTERM, 128 + N the loop was killed by
+(bundle, wheel output) or the loop crashed, 2 bad arguments, 3 ended with ERROR latched, 4
+a device of the loop could not be opened or the sensor configured, 130 / 143 SIGINT / SIGTERM, 128 + N the loop was killed by
 signal N.
 
 The device drivers, the runtime and the bundle loader are imported when a command needs them
@@ -41,6 +41,7 @@ from jaxslide_runtime import qolo
 
 PROG = "jaxslide-runtime"
 EXIT_REFUSED = 1
+EXIT_NOT_STARTED = 4  # = loop.EXIT_NOT_STARTED
 #: The baud rates a serial port accepts here (the Rokubi's default is 460800).
 BAUDRATE_RANGE = (1200, 4_000_000)
 
@@ -248,7 +249,8 @@ def build_parser() -> argparse.ArgumentParser:
 # -------------------------------------------------------------------------------------------------
 
 def version() -> str:
-    from importlib.metadata import PackageNotFoundError, version as dist_version
+    from importlib.metadata import PackageNotFoundError
+    from importlib.metadata import version as dist_version
     try:
         return dist_version("jaxslide-runtime")
     except PackageNotFoundError:
@@ -377,7 +379,7 @@ def run_loop(args, bundle, wheels, supervisor_pid: int | None) -> int:
         clock = make_clock(args.clock)
     except (ValueError, OSError) as error:
         _error(f"cannot start the loop: {type(error).__name__}: {error}")
-        return EXIT_REFUSED
+        return EXIT_NOT_STARTED
     log = LogWriter(args.log)
     try:
         loop = ControlLoop(runtime, sensor, wheels, nominal, clock, log, odometry=odometry,

@@ -184,7 +184,7 @@ class LockstepClock:
                 return False
             try:
                 chunk = self._sock.recv(4096)
-            except socket.timeout:
+            except TimeoutError:
                 continue
             except OSError:
                 chunk = b""

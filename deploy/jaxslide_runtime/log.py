@@ -274,8 +274,9 @@ def plot_log(path: str | os.PathLike, out_png: str | os.PathLike) -> str:
     for ft, name in fault_times:
         if name not in seen:
             seen.add(name)
-            ax_state.annotate(name, (ft, len(states) - 0.5), fontsize="x-small", color="r",
-                              rotation=90, va="top")
+            ax_state.annotate(name, (ft, len(states) - 0.4), fontsize="x-small", color="r",
+                              va="bottom", ha="left")
+    ax_state.set_ylim(-0.5, len(states) + 0.8)
     ax_state.set_ylabel("state / faults")
     ax_state.set_xlabel("loop time [s]")
     ax_force.set_title(f"{os.path.basename(os.fspath(path))}: {len(cycles)} cycles"

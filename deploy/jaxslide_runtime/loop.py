@@ -160,7 +160,7 @@ def stop_periods(command, limits: RobotLimits, period: float) -> int:
     v, w = abs(float(command[0])), abs(float(command[1]))
     dv, dw = limits.max_acceleration * period, limits.max_angular_acceleration * period
     # 1e-9: an exact multiple of the step must not round up to one more period.
-    return int(math.ceil(max(v / dv if dv > 0 else 0.0, w / dw if dw > 0 else 0.0) - 1e-9))
+    return math.ceil(max(v / dv if dv > 0 else 0.0, w / dw if dw > 0 else 0.0) - 1e-9)
 
 
 class ControlLoop:
@@ -352,8 +352,8 @@ class ControlLoop:
                                     f"activate needs INACTIVE, the loop is {self.state.value}")
         if self._estop_asserted():
             return self._transition(LifecycleState.ACTIVE, False, "the e-stop is asserted")
-        needed = max(1, int(round(CALIBRATION_TIME / self.period)))
-        limit = int(math.ceil(CALIBRATION_TIMEOUT / self.period))
+        needed = max(1, round(CALIBRATION_TIME / self.period))
+        limit = math.ceil(CALIBRATION_TIMEOUT / self.period)
         self._calibration = []
         self._depth += 1
         try:
@@ -803,4 +803,4 @@ def _versions() -> dict:
 
 def _utc_now() -> str:
     import datetime
-    return datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+    return datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")

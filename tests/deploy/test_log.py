@@ -14,9 +14,14 @@ import time
 
 import numpy as np
 import pytest
-
-from jaxslide_runtime.log import (FLUSH_INTERVAL, FLUSH_RECORDS, LogWriter, append_record,
-                                  plot_log, read_log)
+from jaxslide_runtime.log import (
+    FLUSH_INTERVAL,
+    FLUSH_RECORDS,
+    LogWriter,
+    append_record,
+    plot_log,
+    read_log,
+)
 
 PERIOD = 0.005
 #: Slack on the kill test's time bound [s]: the child's scheduling on a shared 2-core machine.

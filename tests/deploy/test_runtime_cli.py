@@ -15,12 +15,11 @@ import pytest
 
 sys.path.insert(0, os.path.dirname(__file__))
 
-import loop_fakes  # noqa: E402
-from loop_fakes import FakeNominal, FakeRuntime, FakeSensor, FakeWheels, fake_bundle  # noqa: E402
-
+import test_loop  # noqa: E402  (the Protocol-level fakes)
 from jaxslide_runtime import cli  # noqa: E402
 from jaxslide_runtime.clock import SteppedClock  # noqa: E402
 from jaxslide_runtime.log import FLUSH_INTERVAL, LogWriter, read_log  # noqa: E402
+from test_loop import FakeNominal, FakeRuntime, FakeSensor, FakeWheels, fake_bundle  # noqa: E402
 
 TESTS = os.path.dirname(os.path.abspath(__file__))
 DEPLOY = os.path.abspath(os.path.join(TESTS, "..", "..", "deploy"))
@@ -149,7 +148,7 @@ def fakes(monkeypatch):
         "sensor", FakeSensor()))
     monkeypatch.setattr(cli, "make_wheels", wheels)
     monkeypatch.setattr(cli, "make_nominal", lambda spec: FakeNominal((0.3, 0.0)))
-    monkeypatch.setattr(cli, "make_odometry", loop_fakes.Odometry)
+    monkeypatch.setattr(cli, "make_odometry", test_loop.Odometry)
     monkeypatch.setattr(cli, "make_clock", lambda spec: SteppedClock())
     return made
 
@@ -191,14 +190,14 @@ def test_run_sensor_configuration_failure_exits_4(tmp_path, capsys, fakes):
 CHILD = textwrap.dedent("""
     import sys
     sys.path.insert(0, {tests!r})
-    import loop_fakes
+    import test_loop as fakes
     from jaxslide_runtime import cli
-    cli.load_bundle_arg = lambda value: loop_fakes.fake_bundle()
-    cli.make_runtime = lambda bundle: loop_fakes.FakeRuntime(bundle=bundle)
-    cli.make_sensor = lambda port, baud: loop_fakes.FakeSensor()
-    cli.make_wheels = lambda spec: loop_fakes.FileWheels({wheels!r})
-    cli.make_nominal = lambda spec: loop_fakes.FakeNominal((0.3, 0.0))
-    cli.make_odometry = loop_fakes.Odometry
+    cli.load_bundle_arg = lambda value: fakes.fake_bundle()
+    cli.make_runtime = lambda bundle: fakes.FakeRuntime(bundle=bundle)
+    cli.make_sensor = lambda port, baud: fakes.FakeSensor()
+    cli.make_wheels = lambda spec: fakes.FileWheels({wheels!r})
+    cli.make_nominal = lambda spec: fakes.FakeNominal((0.3, 0.0))
+    cli.make_odometry = fakes.Odometry
     sys.exit(cli.main(sys.argv[1:]))
 """)
 
@@ -288,5 +287,5 @@ def test_python_dash_m_entry_point(tmp_path):
     done = subprocess.run([sys.executable, "-m", "jaxslide_runtime", "run", "--bundle",
                            "paper", "--sensor", "loop://", "--wheels", "bogus", "--nominal",
                            "constant:0,0", "--log", str(tmp_path / "x.jsonl")],
-                          env=env, capture_output=True, text=True, timeout=60)
+                          check=False, env=env, capture_output=True, text=True, timeout=60)
     assert done.returncode == 2 and "argument --wheels: 'bogus'" in done.stderr
