@@ -17,8 +17,8 @@ SIGINT, SIGTERM and SIGUSR1 (e-stop) sent to the supervisor are forwarded to the
 loop process dies abnormally (killed, crashed), the supervisor writes zero, disables the
 outputs and appends a ``supervisor`` event to the log. Exit codes: 0 ended cleanly, 1 refused
 (bundle, wheel output) or the loop crashed, 2 bad arguments, 3 ended with ERROR latched, 4
-a device of the loop could not be opened or the sensor configured, 130 / 143 SIGINT / SIGTERM, 128 + N the loop was killed by
-signal N.
+a device of the loop could not be opened or the sensor configured, 130 / 143 SIGINT /
+SIGTERM, 128 + N the loop was killed by signal N.
 
 The device drivers, the runtime and the bundle loader are imported when a command needs them
 (``make_*`` below), so ``check`` and ``plot`` work without serial or SPI support installed.

@@ -48,8 +48,9 @@ killed or crashed           that holds the same wheel output: it writes zero and
                             outputs at once and appends a ``supervisor`` event to the log.
 (h) supervisor process      Controlled stop, ERROR latched (``loop.SUPERVISOR_LOST``): the
 gone (``supervisor_pid``)   loop no longer has its guard against its own death.
-(i) wheel output raised     Outputs disabled (best effort), ERROR latched
-                            (``loop.WHEEL_OUTPUT``).
+(i) wheel output failed     Outputs disabled (best effort: the DAC may hold a mix of old and
+(its ``fault`` value, e.g.  new channels), ERROR latched (``loop.WHEEL_OUTPUT``).
+SPI, or it raised)
 ==========================  ==================================================================
 
 What "controlled stop" means, with numbers. The stop is ``runtime.stop_step()`` each period:
@@ -561,9 +562,12 @@ class ControlLoop:
             nominal = np.zeros(2)
             faults.append("loop.NOMINAL")
             self._count("loop.NOMINAL")
-        flags = int(getattr(self.nominal, "flags", 0))
+        # ``flags_seen`` (UdpOperator): every flag of the datagrams read this period, so an
+        # ESTOP or RESET followed within the period by a datagram without it is not missed.
+        level = int(getattr(self.nominal, "flags", 0))
+        flags = level | int(getattr(self.nominal, "flags_seen", 0))
         rising = flags & ~self._prev_flags
-        self._prev_flags = flags
+        self._prev_flags = level
 
         # Decide.
         step = None
@@ -641,6 +645,9 @@ class ControlLoop:
         if mode in ("control", "stop"):
             try:
                 self.wheels.write(float(self._command[0]), float(self._command[1]))
+                wheel_fault = getattr(self.wheels, "fault", 0)  # QoloWheels: a value
+                if int(wheel_fault):
+                    raise OSError(", ".join(_flag_names(wheel_fault, "wheels")))
             except Exception as error:
                 faults.append("loop.WHEEL_OUTPUT")
                 self._count("loop.WHEEL_OUTPUT")

@@ -805,3 +805,35 @@ def test_monotonic_clock_wakes_at_absolute_deadlines(spin):
     assert clock.now() - before < WAKE_TOL
     with pytest.raises(ValueError, match="spin"):
         MonotonicClock(spin=-1.0)
+
+
+# ---------------------------------------------------------------------------------------------
+# (i) The wheel output's own fault value; an operator's e-stop pulse within one period
+# ---------------------------------------------------------------------------------------------
+
+class FaultFlag(enum.IntFlag):
+    NONE = 0
+    SPI = 2
+
+
+def test_wheel_output_fault_value_disables_and_latches():
+    p = make_active()
+    p.wheels.fault = FaultFlag.SPI  # QoloWheels reports a failed transfer as a value
+    spin(p, 1)
+    (fault,) = fault_events(p, "loop.WHEEL_OUTPUT")
+    assert "wheels.SPI" in fault["detail"] and p.loop.state is S.ERROR
+    i = p.timeline.index(("log", "fault", "loop.WHEEL_OUTPUT"))
+    assert p.timeline[i - 1] == ("write", 1.0, 0.0)
+    assert p.timeline[i + 1:i + 3] == [("disable",), ("log", "transition", None)]
+    n = len(p.wheels.writes)
+    spin(p, 5)
+    assert len(p.wheels.writes) == n
+
+
+def test_estop_seen_only_within_the_period_still_stops():
+    """UdpOperator: ESTOP in a datagram followed, within the period, by one without it."""
+    p = make_active()
+    p.nominal.flags_seen = FLAG_ESTOP
+    spin(p, 1)
+    assert p.loop.state is S.ERROR and fault_events(p)[0]["fault"] == "loop.ESTOP"
+    assert p.wheels.writes[-1] == (0.0, 0.0)
