@@ -32,6 +32,10 @@ a change in the shared machine's load shows in every row, not in one), the garba
 disabled during timing, one ``perf_counter_ns`` pair around each call (its own cost, the
 ``timer`` row, is not subtracted).
 
+- ``hil_jitter``: the real-time HIL loop (``jaxslide hil --mode realtime``): each active
+  cycle's start lateness after its deadline and the deviation of the cycle spacing from 5 ms,
+  from the runtime's own log (skipped without jaxslide).
+
     python benchmarks/bench_runtime.py --json benchmarks/results/bench_runtime_cpu.json
 """
 
@@ -371,6 +375,43 @@ def run(args) -> dict:
     }
 
 
+def hil_jitter(seconds: float) -> dict:
+    """The HIL loop's period jitter: ``jaxslide hil --mode realtime`` (the runtime process on its
+    monotonic clock at 200 Hz, the plant beside it), then, over the runtime's active cycles in
+    its log, each cycle's start lateness after its deadline and the spacing of consecutive
+    cycle starts. Needs jaxslide (JAX) for the plant: skipped with a message without it."""
+    import subprocess
+    import tempfile
+
+    try:
+        import jaxslide  # noqa: F401
+    except ImportError:
+        return {"skipped": True, "note": "jaxslide is not installed (the HIL plant needs it)"}
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "deploy"))
+    from jaxslide_runtime.log import read_log
+
+    with tempfile.TemporaryDirectory() as out:
+        done = subprocess.run([sys.executable, "-m", "jaxslide", "hil", "--bundle", "paper",
+                               "--mode", "realtime", "--horizon", str(seconds), "--no-compare",
+                               "--out", out], capture_output=True, text=True)
+        if done.returncode:
+            return {"skipped": True, "note": f"jaxslide hil failed: {done.stderr[-500:]}"}
+        log = read_log(Path(out) / "runtime.jsonl")
+    cycles = [c for c in log.cycles if c.get("state") == "ACTIVE"]
+    late = np.array([c["late"] for c in cycles]) * 1e6
+    starts = np.array([c["t"] for c in cycles])  # "t": the cycle's start on the loop clock
+    spacing = np.diff(starts) * 1e6
+    period = log.header["period"] * 1e6
+
+    def stats(x):
+        return {"median_us": float(np.median(x)), "p99_us": float(np.percentile(x, 99)),
+                "p99_9_us": float(np.percentile(x, 99.9)), "max_us": float(x.max())}
+
+    return {"cycles": len(cycles), "period_us": period, "start_lateness": stats(late),
+            "period_deviation": stats(np.abs(spacing - period)),
+            "overruns": int(cycles[-1]["overruns"]) if cycles else 0}
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--json", help="write the report here")
@@ -380,8 +421,12 @@ def main(argv=None):
     parser.add_argument("--coverage-steps", type=int, default=2000,
                         help="untimed steps after the timed ones, counting law activations")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--hil-seconds", type=float, default=8.0,
+                        help="length of the real-time HIL run for the jitter row (0: skip)")
     args = parser.parse_args(argv)
     report = run(args)
+    if args.hil_seconds > 0:
+        report["hil_jitter"] = hil_jitter(args.hil_seconds)
     m = report["machine"]
     print(f"{m['cpu_model']}, {m['cpu_count']} cores; Python {m['python']}, NumPy {m['numpy']}"
           f"; weights: {report['config']['weights']}")
@@ -398,6 +443,13 @@ def main(argv=None):
                  if r.get("law_active_fraction") is not None else ""))
     print(f"targets: {report['targets']}  (load {report['load_average_before'][0]:.2f} -> "
           f"{report['load_average_after'][0]:.2f}, {report['timing_seconds']:.1f} s timing)")
+    j = report.get("hil_jitter")
+    if j and not j.get("skipped"):
+        print(f"HIL real-time loop, {j['cycles']} active cycles: start lateness median "
+              f"{j['start_lateness']['median_us']:.0f} us, p99.9 {j['start_lateness']['p99_9_us']:.0f}"
+              f" us, max {j['start_lateness']['max_us']:.0f} us; overruns {j['overruns']}")
+    elif j:
+        print(f"HIL jitter: {j['note']}")
     if args.json:
         path = Path(args.json)
         path.parent.mkdir(parents=True, exist_ok=True)

@@ -413,7 +413,53 @@ def build_parser() -> argparse.ArgumentParser:
     _add_tune_parser(sub)
     _add_sensitivity_parser(sub)
     _add_export_parser(sub)
+    _add_hil_parser(sub)
     return parser
+
+
+def _hil(args) -> int:
+    import json
+
+    from jaxslide.hil import HilScenario, run_hil
+
+    scenario = HilScenario(speed=args.speed, angle=args.angle, behaviour=args.behaviour,
+                           pedestrian=args.pedestrian, horizon=args.horizon, seed=args.seed)
+    summary = run_hil(args.bundle, scenario, args.out, mode=args.mode, fault=args.fault,
+                      fault_at=args.fault_at, compare=not args.no_compare)
+    keys = ("hil", "jax", "differences", "runtime_exit_code", "periods_to_zero_command",
+            "periods_to_stopped", "log_cycles")
+    print(json.dumps({k: summary[k] for k in keys if k in summary}, indent=1))
+    print(f"wrote {Path(args.out) / 'hil.json'}, trace.npz and runtime.jsonl")
+    return 0
+
+
+def _add_hil_parser(sub) -> None:
+    from jaxslide.hil import FAULTS, MODES
+
+    h = sub.add_parser(
+        "hil", help="hardware in the loop: the robot's runtime process on a simulated Qolo",
+        description="Run the runtime (jaxslide-runtime run, its own process, the real serial "
+                    "driver on a pseudo-terminal, the real DAC encoding) against the planar "
+                    "plant of one collision, optionally with a fault injected; compare with the "
+                    "JAX simulation of the same scenario; write DIR/hil.json, trace.npz and "
+                    "the runtime's log.")
+    h.add_argument("--bundle", required=True,
+                   help="a bundle from 'jaxslide export', or 'paper' for the paper's gains")
+    h.add_argument("--speed", type=float, default=1.0, help="approach speed [m/s] (default 1)")
+    h.add_argument("--angle", type=float, default=0.5236,
+                   help="contact angle on the bumper [rad] (default π/6)")
+    h.add_argument("--behaviour", default="static", help="static, walking or adversarial")
+    h.add_argument("--pedestrian", default="adult", help="adult or child")
+    h.add_argument("--horizon", type=float, default=8.0, help="scenario length [s] (default 8)")
+    h.add_argument("--seed", type=int, default=0, help="sensor noise and offset seed")
+    h.add_argument("--mode", default="lockstep", choices=MODES,
+                   help="lockstep (deterministic) or realtime (default lockstep)")
+    h.add_argument("--fault", default="none", choices=FAULTS, help="fault to inject")
+    h.add_argument("--fault-at", type=float, default=3.0,
+                   help="seconds into the scenario (default 3)")
+    h.add_argument("--no-compare", action="store_true", help="skip the JAX reference run")
+    h.add_argument("--out", required=True, help="output folder")
+    h.set_defaults(func=_hil)
 
 
 def _export(args) -> int:

@@ -1,0 +1,539 @@
+"""Hardware in the loop without hardware: the robot's runtime, as its own process with its real
+drivers, closing the loop around jaxslide's planar plant (issue 12 §6).
+
+    jaxslide hil --bundle FILE|paper [--speed 1.0 --angle 0.52 ...] [--mode lockstep|realtime]
+                 [--fault KIND --fault-at S] --out DIR
+
+What talks to what (every link is the real protocol, faked only at the device's own level):
+
+- **F/T sensor**: a pseudo-terminal. This process holds the master side and plays the Rokubi
+  (:class:`jaxslide_runtime.drivers.rokubi.FakeRokubi`): it answers the configuration commands
+  and writes one real 37-byte frame per control period with the plant's sensor reading (offset
+  and noise included, float32 on the wire). The runtime opens the slave side with its pyserial
+  driver.
+- **Wheels**: the runtime's DAC transfers go to a UNIX datagram socket (``--wheels socket:``);
+  this process decodes them (:func:`~jaxslide_runtime.drivers.qolo_wheels.decode_transfers`)
+  into millivolts and then (v, ω), the command the plant's wheel servos follow after the
+  simulator's command latency (``SimConfig.latency_steps`` periods, the bus and drive delays
+  the runtime does not have here).
+- **Nominal command**: the simulator's planner (the linear DS to the attractor, from the
+  plant's true pose) sent each period as operator datagrams over UDP (``--nominal udp:``).
+- **Clock**: in ``lockstep`` mode this process owns time: it sends one tick per period on a
+  UNIX stream socket (``--clock lockstep:``) and waits for the runtime's cycle-done reply, so a
+  run is deterministic (tests). In ``realtime`` mode both run on their own monotonic clocks at
+  200 Hz and the jitter is real.
+
+The run starts with a pre-roll (:data:`PREROLL`): the plant held at its start, the robot at
+rest, while the runtime configures the sensor and calibrates its offset (about 1 s); then the
+scenario runs from rest (the simulator's scenarios start already driving, which the robot
+cannot). Faults are injected at ``--fault-at`` seconds into the scenario (:data:`FAULTS`). The
+outputs in DIR: ``hil.json`` (the summary below, and the JAX simulation of the same scenario
+beside it), ``trace.npz`` (per period: time, pose, velocity, pedestrian force, nominal, the
+decoded wheel command) and the runtime's own log ``runtime.jsonl``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import select
+import signal
+import socket
+import struct
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxslide_runtime import bundle as rt_bundle
+from jaxslide_runtime.drivers import qolo_wheels, rokubi
+from jaxslide_runtime.nominal import OperatorFlag, send_operator
+
+from jaxslide import stages
+from jaxslide.model.scenarios import BEHAVIOURS, PEDESTRIAN_TYPES, build_scenarios
+from jaxslide.simulate import SimConfig, SimParams, planner_view, simulate
+
+MODES = ("lockstep", "realtime")
+#: Faults the harness injects: the sensor goes silent, sends NaN, flips 1 % of the bits of
+#: every frame, sends a burst of garbage, resets (its timestamp restarts); the loop overruns
+#: (lockstep: the clock jumps by :data:`OVERRUN_PERIODS`; realtime: the runtime is stopped for
+#: as long with SIGSTOP); the operator's e-stop; SIGTERM to the runtime; SIGKILL to its loop.
+FAULTS = ("none", "silent", "nan", "bitflip", "garbage", "reset", "overrun", "estop", "sigterm",
+          "sigkill")
+#: Seconds of the plant held at rest before the scenario starts (sensor configuration and the
+#: runtime's ~1 s offset calibration).
+PREROLL = 1.6
+#: Bit error rate of the "bitflip" fault.
+BIT_ERROR_RATE = 0.01
+#: Length of the "garbage" burst [s].
+GARBAGE_SECONDS = 0.1
+#: Periods the "overrun" fault stalls the runtime.
+OVERRUN_PERIODS = 5
+#: The robot counts as stopped below this speed [m/s] (the freeze threshold of SPEC §7).
+STOPPED_SPEED = 0.05
+#: Waiting for the runtime process (start-up, a cycle) [s].
+START_TIMEOUT = 60.0
+CYCLE_TIMEOUT = 10.0
+
+_TICK = struct.Struct("<QdII")
+_DONE = struct.Struct("<Q")
+
+
+@dataclasses.dataclass(frozen=True)
+class HilScenario:
+    """One Experiment-A-like collision: the robot drives at ``speed`` toward a pedestrian met
+    at ``angle`` on the bumper (SPEC §9).
+
+    speed [m/s];  angle: γ at the contact [rad];  behaviour, pedestrian: names
+    horizon: the scenario's length after the pre-roll [s];  seed: noise, offset
+    """
+
+    speed: float = 1.0
+    angle: float = math.pi / 6
+    behaviour: str = "static"
+    pedestrian: str = "adult"
+    horizon: float = 8.0
+    seed: int = 0
+
+    def __post_init__(self):
+        if not 0.05 <= self.speed <= 1.5:
+            raise ValueError(f"--speed {self.speed}: expected 0.05 to 1.5 m/s")
+        if not -math.pi / 2 <= self.angle <= math.pi / 2:
+            raise ValueError(f"--angle {self.angle}: expected -π/2 to π/2 rad")
+        if self.behaviour not in BEHAVIOURS:
+            raise ValueError(f"--behaviour {self.behaviour!r}: expected one of {list(BEHAVIOURS)}")
+        if self.pedestrian not in PEDESTRIAN_TYPES:
+            raise ValueError(f"--pedestrian {self.pedestrian!r}: expected one of "
+                             f"{list(PEDESTRIAN_TYPES)}")
+        if not 0.5 <= self.horizon <= 120:
+            raise ValueError(f"--horizon {self.horizon}: expected 0.5 to 120 s")
+
+    def scenarios(self):
+        rng = np.random.default_rng(self.seed)
+        return build_scenarios(
+            speed=np.array([self.speed]), angle=np.array([self.angle]),
+            behaviour=np.array([BEHAVIOURS.index(self.behaviour)]),
+            ped_types=np.array([[PEDESTRIAN_TYPES.index(self.pedestrian)]]),
+            walk_velocity=np.array([[-0.5, 0.0]]), jitter=np.zeros((1, 1)),
+            friction=np.array([0.3]), offset=rng.normal(size=(1, 6)),
+            keys=rng.integers(0, 2**32, (1, 2), dtype=np.uint32), approach_time=1.5)
+
+
+def sim_params(bundle: rt_bundle.Bundle) -> tuple[SimParams, str]:
+    """The simulator's parameters and estimator name for a bundle's controller: the HIL plant
+    and the JAX reference run. The runtime's ``ideal`` reads the sensor as it is, which in the
+    simulator is the ``raw`` estimator."""
+    from jaxslide.control import sliding_ds as jsds
+    from jaxslide.geometry import BumperGeometry
+
+    p = bundle.params
+    controller = jsds.ControllerParams(
+        sliding=jsds.SlidingDSGains(**dataclasses.asdict(p.sliding)),
+        admittance=jsds.AdmittanceGains(**dataclasses.asdict(p.admittance)),
+        limits=jsds.RobotLimits(**dataclasses.asdict(p.limits)),
+        geometry=BumperGeometry(**dataclasses.asdict(p.geometry)), kind=p.kind,
+        speed_bound=p.speed_bound, hysteresis=p.hysteresis, time_step=p.time_step)
+    params = SimParams(controller=controller)
+    if bundle.estimator == "lstm":
+        from jaxslide.estimation.lstm import from_arrays
+        return dataclasses.replace(params, estimator=from_arrays(bundle.lstm)), "lstm"
+    return params, "raw"
+
+
+#: The metrics (SPEC §7, :mod:`jaxslide.metrics`) reported for a HIL run and its JAX reference.
+REPORTED = ("peak_force", "onset_time", "transient_time", "settled", "mean_force", "std_force",
+            "force_error", "sliding_time", "time_above_transient", "progress", "frozen_time",
+            "hull_contact_time", "peak_hull_force")
+
+
+def trace_metrics(params: SimParams, scenario, trace: dict, horizon: float) -> dict:
+    """The simulator's per-scenario metrics (SPEC §7) of a recorded HIL trace: the same
+    accumulators ``simulate`` folds each control period, run over the trace (time, pose,
+    velocity, ped_forces, on_arc), so a HIL run and the simulation are measured alike.
+    ``scenario``: the one-scenario batch. Also ``passed``: the robot's axle ends ahead of the
+    pedestrian's centre along the approach (+x)."""
+    from jaxslide.metrics import finalize_metrics, init_metric_state, update_metric_state
+
+    one = jax.tree_util.tree_map(lambda x: jnp.asarray(x[0]), scenario)
+    planner = stages.get_planner(SimConfig().planner)
+    ctrl = params.controller
+    dt = ctrl.time_step
+    point = jax.vmap(planner.tracked_point, in_axes=(None, 0))(
+        params.planner, jnp.asarray(trace["pose"], jnp.float32))
+    m = init_metric_state(point[0], one.attractor, trace["ped_forces"].shape[1])
+
+    def fold(m, x):
+        t, forces, arc, speed, pt = x
+        return update_metric_state(SimConfig().metrics, m, time=t, dt=dt,
+                                   force_limit=ctrl.sliding.force_limit,
+                                   activation_force=ctrl.sliding.activation_force,
+                                   ped_forces=forces, on_arc=arc, speed=speed, point=pt,
+                                   attractor=one.attractor), None
+
+    xs = tuple(jnp.asarray(trace[k], jnp.float32) for k in ("time", "ped_forces", "on_arc"))
+    m, _ = jax.lax.scan(fold, m, xs + (jnp.asarray(trace["velocity"][:, 0], jnp.float32), point))
+    metrics = finalize_metrics(m, horizon=horizon, dt=dt, force_limit=ctrl.sliding.force_limit,
+                               attractor=one.attractor)
+    out = {k: float(getattr(metrics, k)) for k in REPORTED}
+    out["passed"] = bool(trace["pose"][-1, 0] > trace["ped_position"][-1, 0])
+    return out
+
+
+def jax_reference(bundle: rt_bundle.Bundle, scenario: HilScenario) -> dict:
+    """The JAX simulation of the same scenario and controller, measured like the HIL run."""
+    params, estimator = sim_params(bundle)
+    scenarios = scenario.scenarios()
+    result = simulate(params, scenarios, SimConfig(horizon=scenario.horizon, estimator=estimator,
+                                                   record=True))
+    tr = jax.tree_util.tree_map(lambda x: np.asarray(x[0], np.float64), result.trajectory)
+    out = {k: float(np.asarray(getattr(result.metrics, k))[0]) for k in REPORTED}
+    out["passed"] = bool(tr.pose[-1, 0] > tr.ped_position[-1, 0, 0])
+    return out
+
+
+class _Plant:
+    """The planar plant of one scenario, stepped one control period at a time (jitted)."""
+
+    def __init__(self, params: SimParams, scenario: HilScenario, config: SimConfig):
+        self.scenario = scenario.scenarios()
+        one = jax.tree_util.tree_map(lambda x: x[0], self.scenario)
+        backend = stages.get_backend(config.backend)
+        planner = stages.get_planner(config.planner)
+        dt = params.controller.time_step / config.substeps
+
+        def look(state, noise):
+            obs = backend.observe(params.plant, one, state, noise)
+            nominal = planner.command(params.planner, obs.pose, obs.time,
+                                      planner_view(one, obs.ped_position, obs.ped_velocity))
+            return obs.wrench, nominal, obs.ped_force, obs.on_arc, obs.pose, obs.velocity, \
+                obs.ped_position[0]
+
+        def advance(state, command):
+            def sub(s, _):
+                return backend.step(params.plant, one, s, command, dt), None
+            return jax.lax.scan(sub, state, None, length=config.substeps)[0]
+
+        self.look = jax.jit(look)
+        self.advance = jax.jit(advance)
+        state = backend.init(params.plant, one)
+        # From rest: the robot cannot start already driving as the simulator's scenarios do.
+        self.state = state.replace(velocity=jnp.zeros_like(state.velocity))
+        self.noise_key = one.key
+        # Compiled now, before the runtime starts: a compilation inside the real-time loop
+        # would stall the sensor stream (and trip the runtime's watchdog).
+        # With the arguments' types of the loop, twice: the first output state may carry
+        # other weak types than the initial one.
+        state = self.state
+        for _ in range(2):
+            jax.block_until_ready(self.look(state, np.zeros(6, np.float32)))
+            state = jax.block_until_ready(self.advance(state, jnp.asarray(np.zeros(2),
+                                                                          jnp.float32)))
+
+
+def _free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _children(pid: int) -> list[int]:
+    try:
+        text = Path(f"/proc/{pid}/task/{pid}/children").read_text()
+    except OSError:
+        return []
+    return [int(p) for p in text.split()]
+
+
+class Harness:
+    """One HIL run (see the module docstring). ``run()`` returns the summary dict."""
+
+    def __init__(self, bundle_arg: str, scenario: HilScenario, out: Path, mode: str = "lockstep",
+                 fault: str = "none", fault_at: float = 3.0, latency_steps: int = 3,
+                 runtime_python: str = sys.executable):
+        if mode not in MODES:
+            raise ValueError(f"--mode {mode!r}: expected one of {list(MODES)}")
+        if fault not in FAULTS:
+            raise ValueError(f"--fault {fault!r}: expected one of {list(FAULTS)}")
+        if not 0.0 <= fault_at <= scenario.horizon:
+            raise ValueError(f"--fault-at {fault_at}: expected 0 to the horizon "
+                             f"({scenario.horizon} s)")
+        self.bundle_arg = bundle_arg
+        self.bundle = (rt_bundle.paper_bundle() if bundle_arg == "paper"
+                       else rt_bundle.load_bundle(bundle_arg))
+        self.scenario, self.out, self.mode = scenario, Path(out), mode
+        self.fault, self.fault_at, self.latency_steps = fault, fault_at, latency_steps
+        self.python = runtime_python
+        self.period = self.bundle.params.time_step
+
+    # -- the runtime process ------------------------------------------------------------------
+
+    def _start_runtime(self, tmp: Path, slave_path: str, port: int):
+        cmd = [self.python, "-m", "jaxslide_runtime", "run", "--bundle", self.bundle_arg,
+               "--sensor", slave_path, "--wheels", f"socket:{tmp / 'dac.sock'}",
+               "--nominal", f"udp:127.0.0.1:{port}", "--log", str(self.out / "runtime.jsonl"),
+               "--activate"]
+        if self.mode == "lockstep":
+            cmd += ["--clock", f"lockstep:{tmp / 'clock.sock'}"]
+        env = dict(os.environ)
+        self.stderr_path = self.out / "runtime.stderr"
+        return subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                                stderr=open(self.stderr_path, "wb"), env=env)
+
+    # -- one run --------------------------------------------------------------------------------
+
+    def run(self) -> dict:
+        self.out.mkdir(parents=True, exist_ok=True)
+        params, estimator = sim_params(self.bundle)
+        config = SimConfig(horizon=self.scenario.horizon, estimator=estimator,
+                           latency_steps=self.latency_steps)
+        plant = _Plant(params, self.scenario, config)
+        rng = np.random.default_rng(self.scenario.seed + 1)
+        with tempfile.TemporaryDirectory(prefix="jaxslide-hil-") as tmp:
+            tmp = Path(tmp)
+            master, slave, slave_path = rokubi.open_pty()
+            fake = rokubi.FakeRokubi(master)
+            dac = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+            dac.bind(str(tmp / "dac.sock"))
+            dac.setblocking(False)
+            port = _free_udp_port()
+            operator = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            listener = None
+            if self.mode == "lockstep":
+                listener = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+                listener.bind(str(tmp / "clock.sock"))
+                listener.listen(1)
+                listener.setblocking(False)
+            proc = self._start_runtime(tmp, slave_path, port)
+            try:
+                trace, events = self._loop(plant, fake, dac, operator, port, listener, proc, rng)
+            finally:
+                try:
+                    proc.wait(10 if self.mode == "lockstep" else 0.0)
+                except subprocess.TimeoutExpired:
+                    pass
+                if proc.poll() is None:
+                    proc.send_signal(signal.SIGTERM)
+                    try:
+                        proc.wait(10)
+                    except subprocess.TimeoutExpired:
+                        proc.kill()
+                        proc.wait()
+                for s in (dac, operator, listener):
+                    if s is not None:
+                        s.close()
+                os.close(master)
+                os.close(slave)
+        return self._report(trace, events, proc.returncode)
+
+    def _loop(self, plant, fake, dac, operator, port, listener, proc, rng):
+        period = self.period
+        lockstep = self.mode == "lockstep"
+        conn = None
+        start = time.monotonic()
+        if lockstep:
+            # The runtime configures the sensor, then connects its clock.
+            while conn is None:
+                fake.service(0.005)
+                try:
+                    conn, _ = listener.accept()
+                except BlockingIOError:
+                    pass
+                if proc.poll() is not None:
+                    raise RuntimeError(f"the runtime exited with {proc.returncode} before its "
+                                       f"clock connected: {self.stderr_path.read_text()[-2000:]}")
+                if time.monotonic() - start > START_TIMEOUT:
+                    raise RuntimeError("the runtime did not connect its lockstep clock")
+            conn.settimeout(CYCLE_TIMEOUT)
+        preroll = int(round(PREROLL / period))
+        steps = int(round(self.scenario.horizon / period))
+        fault_step = preroll + int(round(self.fault_at / period))
+        mv = qolo_wheels.DISABLED
+        queue = [np.zeros(2)] * self.latency_steps
+        records = {k: [] for k in ("time", "pose", "velocity", "ped_forces", "on_arc",
+                                   "ped_position", "nominal", "command", "applied")}
+        events = {"fault_step": fault_step, "fault_time": (fault_step - preroll) * period,
+                  "runtime_alive_at_end": True}
+        timestamp = 1_000_000
+        garbage_until = -1
+        seq = 0
+        k = 0
+        next_deadline = time.monotonic()
+        noise_keys = jax.random.split(plant.noise_key, preroll + steps + 1)
+        noise = np.asarray(jax.vmap(lambda key: jax.random.normal(key, (6,)))(noise_keys),
+                           np.float32)
+        while k < preroll + steps:
+            held = k < preroll
+            wrench, nominal, ped_forces, on_arc, pose, velocity, ped_xy = plant.look(plant.state,
+                                                                                     noise[k])
+            wrench = np.asarray(wrench, np.float64)
+            nominal = np.zeros(2) if held else np.asarray(nominal, np.float64)
+            flags = 0
+            faulting = k >= fault_step and self.fault != "none"
+            if faulting and self.fault == "estop":
+                flags |= int(OperatorFlag.ESTOP)
+            send_operator(operator, ("127.0.0.1", port), seq, float(nominal[0]),
+                          float(nominal[1]), flags)
+            # The sensor.
+            fake.service(0.0)
+            sent = 0
+            if faulting and self.fault == "reset" and k == fault_step:
+                fake.reboot()
+                sent += len(rokubi.BOOT_TEXT)
+                timestamp = 0
+            if faulting and self.fault == "garbage" and k == fault_step:
+                garbage_until = k + int(round(GARBAGE_SECONDS / period))
+            if fake.mode == "run" and not (faulting and self.fault == "silent"):
+                if k < garbage_until:
+                    junk = rng.integers(0, 256, rokubi.FRAME_SIZE, dtype=np.uint8).tobytes()
+                    fake.send(junk)
+                    sent += len(junk)
+                else:
+                    values = (np.full(6, np.nan) if faulting and self.fault == "nan" else wrench)
+                    frame = rokubi.encode_frame(values, timestamp % 2**32)
+                    if faulting and self.fault == "bitflip":
+                        bits = np.unpackbits(np.frombuffer(frame, np.uint8))
+                        bits ^= (rng.random(bits.size) < BIT_ERROR_RATE).astype(np.uint8)
+                        frame = np.packbits(bits).tobytes()
+                    fake.send(frame)
+                    sent += len(frame)
+            timestamp += int(round(period * 1e6))
+            # Signals and overruns.
+            if faulting and k == fault_step:
+                self._signal_fault(proc)
+            jump = OVERRUN_PERIODS if (faulting and self.fault == "overrun" and k == fault_step) else 0
+            # One cycle of the runtime.
+            alive = True
+            if lockstep:
+                seq += 1 + jump
+                try:
+                    conn.sendall(_TICK.pack(seq, seq * period, sent, 0))
+                    alive = self._await_cycle(conn, fake, proc)
+                except OSError:
+                    alive = False
+            else:
+                seq += 1
+                next_deadline += period * (1 + jump)
+                time.sleep(max(0.0, next_deadline - time.monotonic()))
+            if (not alive or proc.poll() is not None) and events["runtime_alive_at_end"]:
+                events.update(runtime_alive_at_end=False, runtime_gone_step=k)
+                try:
+                    proc.wait(CYCLE_TIMEOUT)  # the supervisor's last transfers are sent by then
+                except subprocess.TimeoutExpired:
+                    pass
+            mv = self._drain_dac(dac, mv)
+            command = np.array(qolo_wheels.body_velocity_from_millivolts(mv))
+            queue.append(command)
+            applied = queue.pop(0)
+            for _ in range(1 + jump):
+                if not held:
+                    plant.state = plant.advance(plant.state, jnp.asarray(applied, jnp.float32))
+            for name, value in (("time", (k - preroll) * period), ("pose", pose),
+                                ("velocity", velocity), ("ped_forces", ped_forces),
+                                ("on_arc", on_arc),
+                                ("ped_position", ped_xy), ("nominal", nominal),
+                                ("command", command), ("applied", applied)):
+                records[name].append(np.asarray(value, np.float64))
+            k += 1 + jump
+            if not events["runtime_alive_at_end"] and k > events["runtime_gone_step"] + 200:
+                break
+        if conn is not None:
+            conn.close()  # the runtime sees the clock end and shuts down cleanly
+        trace = {name: np.stack(v) for name, v in records.items()}
+        return trace, events
+
+    @staticmethod
+    def _await_cycle(conn, fake, proc) -> bool:
+        """Wait for the runtime's cycle-done reply, answering the sensor's configuration
+        commands meanwhile (the runtime configures the sensor after its clock connects, and
+        may reconfigure it later); False if the runtime went away."""
+        reply = b""
+        deadline = time.monotonic() + CYCLE_TIMEOUT
+        while len(reply) < _DONE.size:
+            ready, _, _ = select.select([conn], [], [], 0.002)
+            if ready:
+                chunk = conn.recv(_DONE.size - len(reply))
+                if not chunk:
+                    return False
+                reply += chunk
+            else:
+                fake.service(0.0)
+                if proc.poll() is not None or time.monotonic() > deadline:
+                    return False
+        return True
+
+    def _signal_fault(self, proc) -> None:
+        if self.fault == "sigterm":
+            proc.send_signal(signal.SIGTERM)
+        elif self.fault == "sigkill":
+            children = _children(proc.pid)
+            os.kill(children[0] if children else proc.pid, signal.SIGKILL)
+        elif self.fault == "overrun" and self.mode == "realtime":
+            proc.send_signal(signal.SIGSTOP)
+            time.sleep(OVERRUN_PERIODS * self.period)
+            proc.send_signal(signal.SIGCONT)
+
+    @staticmethod
+    def _drain_dac(dac, mv):
+        transfers = []
+        while True:
+            try:
+                transfers.append(dac.recv(64))
+            except (BlockingIOError, InterruptedError):
+                break
+        if transfers:
+            mv = qolo_wheels.decode_transfers(transfers, previous=mv)
+        return mv
+
+    def _report(self, trace, events, returncode) -> dict:
+        from jaxslide_runtime.log import read_log
+
+        scenario_part = trace["time"] >= 0
+        t = trace["time"][scenario_part]
+        params, _ = sim_params(self.bundle)
+        summary = trace_metrics(params, self.scenario.scenarios(),
+                                {k: v[scenario_part] for k, v in trace.items()},
+                                self.scenario.horizon)
+        out = {"bundle": self.bundle_arg, "bundle_sha256": self.bundle.sha256,
+               "scenario": dataclasses.asdict(self.scenario), "mode": self.mode,
+               "fault": self.fault, "fault_at": self.fault_at, "runtime_exit_code": returncode,
+               "hil": summary, **events}
+        if self.fault != "none":
+            after = t >= events["fault_time"]
+            command = trace["command"][scenario_part][after]
+            speed = np.abs(trace["velocity"][scenario_part][after, 0])
+            zero = np.flatnonzero(np.all(command == 0.0, axis=1))
+            still = np.flatnonzero(speed < STOPPED_SPEED)
+            out["periods_to_zero_command"] = int(zero[0]) if zero.size else None
+            out["periods_to_stopped"] = int(still[0]) if still.size else None
+            out["command_zero_to_end"] = bool(zero.size and np.all(
+                np.all(command[zero[0]:] == 0.0, axis=1)))
+        log = read_log(self.out / "runtime.jsonl")
+        out["log_cycles"] = len(log.cycles)
+        out["log_skipped_lines"] = log.skipped
+        out["log_events"] = [{k: e.get(k) for k in ("event", "name", "t", "k", "reason", "fault")
+                              if k in e} for e in log.events]
+        np.savez(self.out / "trace.npz", **trace)
+        (self.out / "hil.json").write_text(json.dumps(out, indent=1, default=str) + "\n")
+        return out
+
+
+def run_hil(bundle: str, scenario: HilScenario, out, mode="lockstep", fault="none",
+            fault_at=3.0, compare=True) -> dict:
+    """A HIL run and, with ``compare``, the JAX simulation of the same scenario beside it."""
+    harness = Harness(bundle, scenario, Path(out), mode=mode, fault=fault, fault_at=fault_at)
+    summary = harness.run()
+    if compare:
+        summary["jax"] = jax_reference(harness.bundle, scenario)
+        hil, ref = summary["hil"], summary["jax"]
+        summary["differences"] = {k: hil[k] - ref[k] for k in
+                                  ("peak_force", "onset_time", "transient_time", "mean_force",
+                                   "std_force", "progress")
+                                  if k in hil and k in ref}
+        (Path(out) / "hil.json").write_text(json.dumps(summary, indent=1, default=str) + "\n")
+    return summary

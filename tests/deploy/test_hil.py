@@ -1,0 +1,110 @@
+"""Hardware in the loop without hardware (issue 12 §6): the runtime as its own process, its
+real Rokubi driver on a pseudo-terminal and its real DAC encoding, around the planar plant.
+
+Lockstep mode (deterministic). With the paper's gains and with exported tuned gains, Experiment
+A collisions slide at F_n ± 20 N after the transient and pass the pedestrian, as the JAX
+simulation of the same scenario does; each injected fault ends in a stopped robot within the
+stated periods, with the fault in the log and the cycles logged before it intact.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+from jaxslide_runtime import qolo
+from jaxslide_runtime.log import read_log
+
+from jaxslide.export import export
+from jaxslide.hil import FAULTS, HilScenario, run_hil
+
+#: The sliding force band of the issue: F_n ± this [N], after the transient.
+BAND = 20.0
+#: The HIL run and the JAX simulation of the same scenario: largest differences accepted in the
+#: peak force [N] and the mean sliding force [N]. They differ by design: the HIL robot starts
+#: from rest (the simulator's scenarios start already driving), frames carry float32, the
+#: offset is the runtime's own calibration and the DAC quantises the command.
+PEAK_DIFFERENCE = 25.0
+MEAN_DIFFERENCE = 10.0
+#: Faults end in a zero command within: detection (3 periods for a silent or garbled sensor),
+#: then the controlled stop at the acceleration limits from the command at the fault, then the
+#: loop's force-zero margin (3 periods).
+DETECTION_PERIODS = 3
+MARGIN_PERIODS = 3
+#: Faults answered by zero at once (e-stop, SIGTERM, SIGKILL): periods to a zero command.
+IMMEDIATE_PERIODS = 2
+#: Periods of cycles a SIGKILL may lose (the log's flush interval, 0.5 s, plus scheduling).
+KILL_LOSS_PERIODS = 150
+
+TUNED = {"virtual_mass": 0.5, "tangential_damping": 0.0, "normal_damping": 3.0,
+         "force_limit": 35.0, "activation_force": 15.0, "max_contact_speed": 0.8,
+         "release_force": 10.0}
+
+
+@pytest.fixture(scope="module")
+def tuned_bundle(tmp_path_factory):
+    d = tmp_path_factory.mktemp("tuned")
+    (d / "gains.json").write_text(json.dumps(TUNED))
+    export(str(d / "gains.json"), str(d / "tuned.npz"), estimator="raw", log=lambda *_: None)
+    return str(d / "tuned.npz")
+
+
+@pytest.mark.parametrize("gains, speed", [("paper", 0.75), ("paper", 1.25), ("tuned", 1.0)])
+def test_hil_reproduces_the_simulated_sliding(gains, speed, tuned_bundle, tmp_path):
+    bundle = "paper" if gains == "paper" else tuned_bundle
+    force_limit = (qolo.PAPER_GAINS if gains == "paper" else TUNED)["force_limit"]
+    summary = run_hil(bundle, HilScenario(speed=speed, horizon=6.0), tmp_path)
+    hil, ref = summary["hil"], summary["jax"]
+    assert summary["runtime_exit_code"] == 0, (tmp_path / "runtime.stderr").read_text()
+    for run in (hil, ref):
+        assert run["settled"] == 1.0 and run["passed"], run
+        assert abs(run["mean_force"] - force_limit) <= BAND, run
+    diff = summary["differences"]
+    assert abs(diff["peak_force"]) <= PEAK_DIFFERENCE, diff
+    assert abs(diff["mean_force"]) <= MEAN_DIFFERENCE, diff
+    log = read_log(tmp_path / "runtime.jsonl")
+    assert log.skipped == 0 and not [e for e in log.events if e["event"] == "fault"]
+
+
+def _stop_bound(command) -> int:
+    """Periods of a controlled stop from ``command`` (v, ω) at Qolo's acceleration limits."""
+    v, w = command
+    return math.ceil(max(abs(v) / (qolo.MAX_ACCELERATION * qolo.CONTROL_PERIOD),
+                         abs(w) / (qolo.MAX_ANGULAR_ACCELERATION * qolo.CONTROL_PERIOD)))
+
+
+EXPECTED = {"silent": "loop.WATCHDOG", "nan": "loop.WATCHDOG", "bitflip": "loop.WATCHDOG",
+            "garbage": "loop.WATCHDOG", "reset": "loop.SENSOR_FAULT", "overrun": "loop.LATE",
+            "estop": "loop.ESTOP", "sigterm": "SIGTERM", "sigkill": "SIGKILL"}
+
+
+@pytest.mark.parametrize("fault", [f for f in FAULTS if f != "none"])
+def test_each_fault_ends_in_a_stopped_robot(fault, tmp_path):
+    fault_at = 2.0  # in the sliding phase of the 1 m/s collision
+    summary = run_hil("paper", HilScenario(speed=1.0, horizon=3.5), tmp_path, fault=fault,
+                      fault_at=fault_at, compare=False)
+    import numpy as np
+
+    trace = np.load(tmp_path / "trace.npz")
+    at = int(np.argmax(trace["time"] >= summary["fault_time"]))
+    before = trace["command"][at - 1]
+    assert summary["command_zero_to_end"], summary
+    if fault in ("estop", "sigterm", "sigkill"):
+        assert summary["periods_to_zero_command"] <= IMMEDIATE_PERIODS, summary
+    else:
+        bound = DETECTION_PERIODS + _stop_bound(before) + MARGIN_PERIODS
+        assert summary["periods_to_zero_command"] <= bound, (summary, bound)
+    assert summary["periods_to_stopped"] is not None
+    log = read_log(tmp_path / "runtime.jsonl")
+    text = json.dumps(log.events)
+    assert EXPECTED[fault] in text, log.events
+    # Nothing logged before the fault is lost: every cycle from the start up to the fault (up
+    # to the flush interval before a SIGKILL) is in the log, in order.
+    ks = [c["k"] for c in log.cycles]
+    assert ks == sorted(ks) and ks[0] == 0
+    fault_cycle = summary["fault_step"]
+    last_needed = fault_cycle - (KILL_LOSS_PERIODS if fault == "sigkill" else 0)
+    assert set(range(last_needed)) <= set(ks), (last_needed, ks[-1])
+    expected_exit = {"sigterm": 143, "sigkill": 137}.get(fault, 3)
+    assert summary["runtime_exit_code"] == expected_exit, summary
