@@ -127,7 +127,8 @@ def main(argv=None) -> int:
         Path(args.json).write_text(text + "\n")
     s, f = result["runtime_step"], result["frames"]
     bad = (s["nan_commands"] + s["out_of_limit_commands"] + s["over_acceleration_commands"]
-           + s["exceptions"] + f.get("corrupted_accepted", 0) + f.get("exceptions", 0))
+           + s["exceptions"] + f["corrupted_accepted"] + f["out_of_order_accepted"]
+           + f["exceptions"])
     return 1 if bad else 0
 
 

@@ -1,16 +1,20 @@
 """Hardware in the loop without hardware (issue 12 §6): the runtime as its own process, its
 real Rokubi driver on a pseudo-terminal and its real DAC encoding, around the planar plant.
 
-Lockstep mode (deterministic). With the paper's gains and with exported tuned gains, Experiment
-A collisions slide at F_n ± 20 N after the transient and pass the pedestrian, as the JAX
-simulation of the same scenario does; each injected fault ends in a stopped robot within the
-stated periods, with the fault in the log and the cycles logged before it intact.
+Lockstep mode (deterministic). With the paper's gains, Experiment A collisions slide at
+F_n ± 20 N after the transient and pass the pedestrian, as the JAX simulation of the same
+scenario does; with the gains of the H100 tuning run (benchmarks/results/tune_gpu_h100,
+exported) the robot passes and the HIL run reproduces the JAX simulation, which for those gains
+does not hold F_n ± 20 N in these head-on collisions (README, "Deploying on Qolo"). Each
+injected fault ends in a stopped robot within the stated periods, with the fault in the log and
+the cycles logged before it intact.
 """
 
 from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 
 import pytest
 from jaxslide_runtime import qolo
@@ -37,29 +41,27 @@ IMMEDIATE_PERIODS = 2
 #: Periods of cycles a SIGKILL may lose (the log's flush interval, 0.5 s, plus scheduling).
 KILL_LOSS_PERIODS = 150
 
-TUNED = {"virtual_mass": 0.5, "tangential_damping": 0.0, "normal_damping": 3.0,
-         "force_limit": 35.0, "activation_force": 15.0, "max_contact_speed": 0.8,
-         "release_force": 10.0}
+#: The gains of a real tuning run (the H100 run of configs/tune_gpu.toml).
+TUNED_GAINS = Path(__file__).parents[2] / "benchmarks/results/tune_gpu_h100/gains.json"
 
 
 @pytest.fixture(scope="module")
 def tuned_bundle(tmp_path_factory):
-    d = tmp_path_factory.mktemp("tuned")
-    (d / "gains.json").write_text(json.dumps(TUNED))
-    export(str(d / "gains.json"), str(d / "tuned.npz"), estimator="raw", log=lambda *_: None)
-    return str(d / "tuned.npz")
+    out = tmp_path_factory.mktemp("tuned") / "tuned.npz"
+    export(str(TUNED_GAINS), str(out), estimator="raw", log=lambda *_: None)
+    return str(out)
 
 
 @pytest.mark.parametrize("gains, speed", [("paper", 0.75), ("paper", 1.25), ("tuned", 1.0)])
 def test_hil_reproduces_the_simulated_sliding(gains, speed, tuned_bundle, tmp_path):
     bundle = "paper" if gains == "paper" else tuned_bundle
-    force_limit = (qolo.PAPER_GAINS if gains == "paper" else TUNED)["force_limit"]
     summary = run_hil(bundle, HilScenario(speed=speed, horizon=6.0), tmp_path)
     hil, ref = summary["hil"], summary["jax"]
     assert summary["runtime_exit_code"] == 0, (tmp_path / "runtime.stderr").read_text()
     for run in (hil, ref):
         assert run["settled"] == 1.0 and run["passed"], run
-        assert abs(run["mean_force"] - force_limit) <= BAND, run
+        if gains == "paper":
+            assert abs(run["mean_force"] - qolo.PAPER_GAINS["force_limit"]) <= BAND, run
     diff = summary["differences"]
     assert abs(diff["peak_force"]) <= PEAK_DIFFERENCE, diff
     assert abs(diff["mean_force"]) <= MEAN_DIFFERENCE, diff
