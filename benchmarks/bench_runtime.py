@@ -45,7 +45,6 @@ import argparse
 import dataclasses
 import gc
 import json
-import math
 import os
 import platform
 import subprocess

@@ -280,10 +280,10 @@ class Harness:
                "--activate"]
         if self.mode == "lockstep":
             cmd += ["--clock", f"lockstep:{tmp / 'clock.sock'}"]
-        env = dict(os.environ)
         self.stderr_path = self.out / "runtime.stderr"
-        return subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                                stderr=open(self.stderr_path, "wb"), env=env)
+        with open(self.stderr_path, "wb") as stderr:
+            return subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                                    stderr=stderr)
 
     # -- one run --------------------------------------------------------------------------------
 

@@ -1,9 +1,16 @@
-"""NumPy-only runtime for the robot (no JAX).
+"""jaxslide-runtime: the sliding-DS contact controller as it runs on Qolo (NumPy and pyserial
+only; nothing here imports JAX, Flax, optax or jaxslide).
 
-``jaxslide_runtime.sliding_ds`` is the 200 Hz controller that runs on Qolo: the float64 NumPy
-twin of the exact mode of ``jaxslide.control.sliding_ds.controller_step`` (all four controller
-kinds), checked against it by ``tests/test_runtime_parity.py``. Nothing under ``deploy/``
-imports JAX.
+- :mod:`.qolo`: Qolo's constants, defined once (the JAX package reads them too);
+- :mod:`.bundle`: the export bundle's format and its checking loader (``jaxslide export``
+  writes it);
+- :mod:`.runtime`: ``Runtime(bundle).step(raw_wrench, nominal, now) -> WheelCommand``;
+- :mod:`.sliding_ds`, :mod:`.lstm`: the law (the float64 twin of the simulator's exact mode,
+  ``tests/test_runtime_parity.py``) and the LSTM estimator;
+- :mod:`.interfaces`, :mod:`.drivers`, :mod:`.nominal`, :mod:`.clock`: the devices behind
+  small interfaces (Rokubi serial, Qolo's DAC, nominal-command sources, clocks);
+- :mod:`.loop`, :mod:`.log`, :mod:`.cli`: the 200 Hz loop, its log, the ``jaxslide-runtime``
+  command.
 """
 
 from jaxslide_runtime.sliding_ds import (

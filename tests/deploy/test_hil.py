@@ -110,3 +110,17 @@ def test_each_fault_ends_in_a_stopped_robot(fault, tmp_path):
     assert set(range(last_needed)) <= set(ks), (last_needed, ks[-1])
     expected_exit = {"sigterm": 143, "sigkill": 137}.get(fault, 3)
     assert summary["runtime_exit_code"] == expected_exit, summary
+
+
+def test_hil_flags_are_checked_before_any_work(tmp_path, capsys):
+    from jaxslide.cli import main
+
+    cases = [(["--speed", "9"], "--speed 9"), (["--angle", "3"], "--angle 3"),
+             (["--behaviour", "dancing"], "--behaviour 'dancing'"),
+             (["--fault-at", "99"], "--fault-at 99"), (["--horizon", "0.1"], "--horizon 0.1")]
+    for extra, words in cases:
+        assert main(["hil", "--bundle", "paper", "--out", str(tmp_path / "o"), *extra]) == 2
+        assert words in capsys.readouterr().err
+    assert main(["hil", "--bundle", str(tmp_path / "none.npz"), "--out", str(tmp_path / "o")]) == 2
+    assert "no such file" in capsys.readouterr().err
+    assert not (tmp_path / "o" / "runtime.jsonl").exists()
