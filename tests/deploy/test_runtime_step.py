@@ -182,3 +182,50 @@ def test_calibration_accepts_rest_and_refuses_touches():
     nan[5, 2] = np.nan
     assert runtime.calibrate(nan).reason == "non-finite samples"
     assert not runtime.calibrate(np.zeros((200, 5))).ok
+
+
+def test_fuzz_script_counts_nothing_bad_on_a_small_run(tmp_path):
+    """benchmarks/fuzz_runtime.py at a small size: every must-be-zero count is 0 and its JSON
+    says so (the 10⁶ run is the benchmark's)."""
+    import json
+    import sys
+    from pathlib import Path
+
+    bench = Path(__file__).resolve().parents[2] / "benchmarks"
+    sys.path.insert(0, str(bench))
+    try:
+        import fuzz_runtime
+    finally:
+        sys.path.remove(str(bench))
+    out = tmp_path / "fuzz.json"
+    assert fuzz_runtime.main(["--samples", "3000", "--frames", "1000", "--json", str(out)]) == 0
+    report = json.loads(out.read_text())
+    s, f = report["runtime_step"], report["frames"]
+    assert s["samples"] == 3000 and s["faulted_steps"] > 0  # the garbage was refused ...
+    assert s["faulted_steps"] < s["samples"]  # ... and the healthy samples ran the law
+    assert s["nan_commands"] == s["out_of_limit_commands"] == s["exceptions"] == 0
+    assert f["corrupted_accepted"] == f["out_of_order_accepted"] == f["exceptions"] == 0
+    assert f["frames_corrupted_sent"] >= 1000 and f["good_accepted"] > 0
+
+
+def test_runtime_benchmark_small_run_writes_its_json(tmp_path):
+    """benchmarks/bench_runtime.py at a small size (no HIL row): every row it could time has
+    ordered percentiles, and the whole step was the Runtime's."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    out = tmp_path / "bench.json"
+    done = subprocess.run([sys.executable, str(root / "benchmarks" / "bench_runtime.py"),
+                           "--steps", "400", "--warmup", "50", "--rounds", "1",
+                           "--coverage-steps", "100", "--hil-seconds", "0", "--json", str(out)],
+                          capture_output=True, text=True, timeout=300, cwd=root)
+    assert done.returncode == 0, done.stderr[-2000:]
+    report = json.loads(out.read_text())
+    assert "Runtime" in report["runtime_measured"]
+    timed = [r for r in report["results"] if not r.get("skipped")]
+    assert {"lstm_stream", "controller_step", "runtime_step"} <= {r["name"] for r in timed}
+    for r in timed:
+        assert 0 < r["median_us"] <= r["p99_us"] <= r["p99_9_us"] <= r["max_us"], r
