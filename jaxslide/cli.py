@@ -6,6 +6,7 @@
                                                  the learned contact estimator (SPEC §8)
     jaxslide tune --config FILE --out DIR        gain tuning (gradients or CMA-ES)
     jaxslide sensitivity --config FILE --out DIR d metric / d gain per scenario
+    jaxslide render RUN --scenario K --out FILE  top-view animation of one scenario of a run
 """
 
 from __future__ import annotations
@@ -84,6 +85,23 @@ SIMULATE_COLUMNS = ("peak_force", "mean_force", "transient_time", "progress", "f
                     "time_above_quasi_static", "secondary_collisions")
 
 
+def _run_source(config_file) -> dict:
+    """The run config file's tables as read, for ``config.json``, with the estimator's files
+    (``simulation.estimator_weights``, ``simulation.svr``) made absolute: they are relative to
+    the config file's folder, and ``jaxslide render`` reads them back from the run folder."""
+    from jaxslide.config import read_toml
+    from jaxslide.config.run import ESTIMATOR_FILES
+
+    source = read_toml(config_file)
+    simulation = source.get("simulation")
+    if isinstance(simulation, dict):
+        base = Path(config_file).parent
+        for field in ESTIMATOR_FILES:
+            if isinstance(simulation.get(field), str):
+                simulation[field] = str((base / simulation[field]).resolve())
+    return json.loads(json.dumps(source, default=str))
+
+
 def _simulate(args) -> int:
     import jax
 
@@ -93,6 +111,7 @@ def _simulate(args) -> int:
     from jaxslide.simulate import simulate
 
     run = load_run_config(args.config)
+    source = _run_source(args.config)
     scenarios = generate_scenarios(run.scenarios)
     result = jax.device_get(simulate(run.params, scenarios, run.sim))
     rows = _summarise(result.metrics, scenarios)
@@ -106,7 +125,11 @@ def _simulate(args) -> int:
                     for k in METRIC_NAMES}
     (out / "metrics.json").write_text(json.dumps({"summary": rows, "per_scenario": per_scenario},
                                                  indent=1))
-    print(f"wrote {out / 'metrics.json'}")
+    # The run config as read, so that the folder can be re-simulated (jaxslide render).
+    (out / "config.json").write_text(json.dumps(
+        {"source": source, "config_file": str(Path(args.config).resolve())}, indent=2) + "\n")
+    for name in ("metrics.json", "config.json"):
+        print(f"wrote {out / name}")
     return 0
 
 
@@ -404,16 +427,19 @@ def build_parser() -> argparse.ArgumentParser:
                          description="Generate the scenarios of a TOML config (see "
                                      "configs/default.toml), simulate them, print a summary "
                                      "per behaviour and pedestrian type and write "
-                                     "DIR/metrics.json.")
+                                     "DIR/metrics.json and DIR/config.json (the config as "
+                                     "read, for jaxslide render).")
     sim.add_argument("--config", default="configs/default.toml",
                      help="run config (default configs/default.toml)")
-    sim.add_argument("--out", required=True, help="output directory for metrics.json")
+    sim.add_argument("--out", required=True,
+                     help="output directory for metrics.json and config.json")
     sim.set_defaults(func=_simulate)
     _add_estimator_parser(sub)
     _add_tune_parser(sub)
     _add_sensitivity_parser(sub)
     _add_export_parser(sub)
     _add_hil_parser(sub)
+    _add_render_parser(sub)
     return parser
 
 
@@ -485,6 +511,40 @@ def _add_export_parser(sub) -> None:
                       help="the paper's published LSTM (.tflite), imported into the bundle")
     ex.add_argument("--out", required=True, help="the bundle file to write")
     ex.set_defaults(func=_export, out_is_file=True)
+
+
+def _render(args) -> int:
+    from jaxslide import render
+
+    done = render.render(args.run, args.scenario, args.out, fps=args.fps, horizon=args.horizon)
+    frames = done.frames
+    print(f"scenario {args.scenario} of {args.run}: {len(frames.period)} frames at {args.fps} "
+          f"fps over {frames.time[-1]:.2f} s, contact in {int(frames.in_contact.any(1).sum())}")
+    print(f"wrote {done.out}")
+    return 0
+
+
+def _add_render_parser(sub) -> None:
+    from jaxslide.render import DEFAULT_FPS
+
+    r = sub.add_parser(
+        "render", help="animate one scenario of a simulate or tune run as a top view",
+        description="Re-simulate scenario K of RUN (the --out folder of jaxslide simulate, or "
+                    "of jaxslide tune: its config with the tuned gains of gains.json) with its "
+                    "trajectory recorded, and write a top-view animation in the world frame: "
+                    "the robot's hull and bumper arc, the pedestrians, the contact point and "
+                    "the force arrow, the path, the attractor, and t, v, ω, F_c, F_n, γ.")
+    r.add_argument("run", metavar="RUN", help="output folder of jaxslide simulate or tune")
+    r.add_argument("--scenario", type=int, required=True, metavar="K",
+                   help="index of the scenario in the run's [scenarios], in [0, count)")
+    r.add_argument("--out", required=True, help="the animation: FILE.gif, or FILE.mp4 "
+                                                "(needs ffmpeg)")
+    r.add_argument("--fps", type=int, default=DEFAULT_FPS,
+                   help=f"frames per second (default {DEFAULT_FPS}); control periods are "
+                        "sampled at this rate")
+    r.add_argument("--horizon", type=float, metavar="S",
+                   help="simulated time [s] (default: the run's)")
+    r.set_defaults(func=_render, out_is_file=True)
 
 
 class OutputError(ValueError):
