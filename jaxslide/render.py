@@ -123,7 +123,7 @@ def load_run(run_dir: str | Path) -> RunSource:
 
     controller = run.params.controller.replace(sliding=read_gains(gains_path), mode=mode)
     return RunSource(dataclasses.replace(run, params=run.params.replace(controller=controller)),
-                     f"gains: tuned ({gains_path}), {mode} mode")
+                     f"gains: tuned ({gains_path}), in tune.eval_mode")
 
 
 def check_out(out: str | Path):
