@@ -35,6 +35,7 @@ decoded wheel command) and the runtime's own log ``runtime.jsonl``.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 import os
@@ -197,38 +198,49 @@ def jax_reference(bundle: rt_bundle.Bundle, scenario: HilScenario) -> dict:
     return out
 
 
+@functools.partial(jax.jit, static_argnames=("config",))
+def _look(params: SimParams, one, state, noise, config: SimConfig):
+    """The observation and the planner's command of one scenario ``one`` (no batch axis)."""
+    obs = stages.get_backend(config.backend).observe(params.plant, one, state, noise)
+    nominal = stages.get_planner(config.planner).command(
+        params.planner, obs.pose, obs.time, planner_view(one, obs.ped_position, obs.ped_velocity))
+    return (obs.wrench, nominal, obs.ped_force, obs.on_arc, obs.pose, obs.velocity,
+            obs.ped_position[0])
+
+
+@functools.partial(jax.jit, static_argnames=("config",))
+def _advance(params: SimParams, one, state, command, config: SimConfig):
+    """One control period of the plant under the wheel command (v, ω) (2,)."""
+    backend = stages.get_backend(config.backend)
+    dt = params.controller.time_step / config.substeps
+
+    def sub(s, _):
+        return backend.step(params.plant, one, s, command, dt), None
+
+    return jax.lax.scan(sub, state, None, length=config.substeps)[0]
+
+
 class _Plant:
-    """The planar plant of one scenario, stepped one control period at a time (jitted)."""
+    """The planar plant of one scenario, stepped one control period at a time. The jitted
+    functions take the parameters and the scenario as arguments, so every run of a process
+    (every test) reuses one compilation."""
 
     def __init__(self, params: SimParams, scenario: HilScenario, config: SimConfig):
         self.scenario = scenario.scenarios()
         one = jax.tree_util.tree_map(lambda x: x[0], self.scenario)
-        backend = stages.get_backend(config.backend)
-        planner = stages.get_planner(config.planner)
-        dt = params.controller.time_step / config.substeps
-
-        def look(state, noise):
-            obs = backend.observe(params.plant, one, state, noise)
-            nominal = planner.command(params.planner, obs.pose, obs.time,
-                                      planner_view(one, obs.ped_position, obs.ped_velocity))
-            return obs.wrench, nominal, obs.ped_force, obs.on_arc, obs.pose, obs.velocity, \
-                obs.ped_position[0]
-
-        def advance(state, command):
-            def sub(s, _):
-                return backend.step(params.plant, one, s, command, dt), None
-            return jax.lax.scan(sub, state, None, length=config.substeps)[0]
-
-        self.look = jax.jit(look)
-        self.advance = jax.jit(advance)
-        state = backend.init(params.plant, one)
+        # Only the stage names and the sub-steps matter to the plant: one static key.
+        key = SimConfig(backend=config.backend, planner=config.planner,
+                        substeps=config.substeps)
+        self.look = functools.partial(_look, params, one, config=key)
+        self.advance = functools.partial(_advance, params, one, config=key)
+        state = stages.get_backend(config.backend).init(params.plant, one)
         # From rest: the robot cannot start already driving as the simulator's scenarios do.
         self.state = state.replace(velocity=jnp.zeros_like(state.velocity))
         self.noise_key = one.key
         # Compiled now, before the runtime starts: a compilation inside the real-time loop
-        # would stall the sensor stream (and trip the runtime's watchdog).
-        # With the arguments' types of the loop, twice: the first output state may carry
-        # other weak types than the initial one.
+        # would stall the sensor stream (and trip the runtime's watchdog). With the
+        # arguments' types of the loop, twice: the first output state may carry other weak
+        # types than the initial one.
         state = self.state
         for _ in range(2):
             jax.block_until_ready(self.look(state, np.zeros(6, np.float32)))
