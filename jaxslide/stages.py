@@ -4,7 +4,8 @@ the contact estimator (:mod:`jaxslide.estimation.estimators`).
 
 ``SimConfig`` names one of each; :func:`check_stages` validates the names and the parameter
 types of ``SimParams`` once, before anything is traced. Adding a stage: one new file that
-defines it, and one line here.
+defines it, and one line here (in :data:`LAZY_BACKENDS` for a backend whose module is a heavy
+import, such as MJX's: it is imported when first named).
 """
 
 from __future__ import annotations
@@ -30,16 +31,31 @@ def _lookup(kind: str, registry: dict, name: str):
     return registry[name]
 
 
+#: Backends whose module is imported on first use (MuJoCo is a heavy import).
+LAZY_BACKENDS = {"mjx": "jaxslide.model.mjx_backend"}
+
+
+def backend_names() -> list[str]:
+    """Every backend's name, the lazily imported ones included."""
+    return sorted(set(BACKENDS) | set(LAZY_BACKENDS))
+
+
 def get_backend(name: str) -> Backend:
-    return _lookup("backend", BACKENDS, name)
+    if name not in backend_names():
+        raise ValueError(f"backend must be one of {backend_names()}, got {name!r}")
+    if name not in BACKENDS:
+        import importlib
+
+        BACKENDS[name] = importlib.import_module(LAZY_BACKENDS[name]).BACKEND
+    return BACKENDS[name]
 
 
 def get_planner(name: str) -> Planner:
     return _lookup("planner", PLANNERS, name)
 
 
-__all__ = ["BACKENDS", "PLANNERS", "ESTIMATORS", "get_backend", "get_planner", "get_estimator",
-           "check_names", "check_stages"]
+__all__ = ["BACKENDS", "LAZY_BACKENDS", "PLANNERS", "ESTIMATORS", "backend_names", "get_backend",
+           "get_planner", "get_estimator", "check_names", "check_stages"]
 
 
 def check_names(backend: str, planner: str, estimator: str) -> None:

@@ -94,8 +94,8 @@ def test_a_registered_planner_and_backend_run_by_name(monkeypatch):
 
 
 def test_unknown_stage_names_list_the_registered_ones():
-    with pytest.raises(ValueError, match=r"backend must be one of \['planar'\], got 'mjx'"):
-        SimConfig(backend="mjx")
+    with pytest.raises(ValueError, match=r"backend must be one of \['mjx', 'planar'\], got 'brax'"):
+        SimConfig(backend="brax")
     with pytest.raises(ValueError, match=r"planner must be one of \['linear_ds'\]"):
         SimConfig(planner="modulated")
     with pytest.raises(ValueError, match="estimator must be one of"):

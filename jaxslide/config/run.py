@@ -25,7 +25,7 @@ from jaxslide.control.sliding_ds import CONTROLLERS, SPEED_BOUNDS, ControllerPar
 from jaxslide.model.scenarios import ScenarioConfig
 from jaxslide.ranges import CONTROLLER, GAIN_RANGES, SIMULATION
 from jaxslide.simulate import SimConfig, SimParams
-from jaxslide.stages import BACKENDS, ESTIMATORS, PLANNERS
+from jaxslide.stages import ESTIMATORS, PLANNERS, backend_names
 from jaxslide.validate import ConfigError, check_choice, check_number, check_unknown
 
 #: [simulation] fields naming the learned estimator's files, per estimator; relative paths
@@ -86,7 +86,7 @@ def controller_from_dict(table: dict[str, Any]) -> ControllerParams:
 def simulation_from_dict(table: dict[str, Any]) -> SimConfig:
     """The [simulation] table, less the estimator's files; SimConfig checks the ranges."""
     table = {k: v for k, v in table.items() if k not in ESTIMATOR_FILES}
-    stages = {"estimator": ESTIMATORS, "backend": BACKENDS, "planner": PLANNERS}
+    stages = {"estimator": ESTIMATORS, "backend": backend_names(), "planner": PLANNERS}
     check_unknown("simulation", table, (*SIMULATION, *stages))
     kwargs = {k: as_float(v) if not SIMULATION[k].integer else v
               for k, v in table.items() if k in SIMULATION}

@@ -11,6 +11,8 @@ World frame W: the floor. Robot frame R: axle midpoint, x forward (SPEC §1).
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 
@@ -249,6 +251,63 @@ def _servo(servo, mass, inertia, error, integral):
     return mass * applied[0], inertia * applied[1], windup
 
 
+class PlantForces(NamedTuple):
+    """The forces of one instant, shared by the backends that integrate them (:func:`physics_step`
+    here, :mod:`jaxslide.model.mjx_backend` through MJX).
+
+    contact: the :class:`ContactInfo`;  contact_force: (2,) their sum on the robot in W [N];
+    contact_torque: () their moment about the axle [N·m];  drive: () the wheel servos' force
+    along the heading [N];  turn: () their yaw torque [N·m];  servo_error: (2,) (v, ω) command
+    minus velocity;  windup: (2,) the anti-windup correction of the servo integrals;
+    ped_force: (P, 2) the total force on each pedestrian in W (contact and stance) [N];
+    transmitted: (3,) the contact wrench reaching the F/T sensor, before its lag [N, N, N·m]
+    """
+
+    contact: ContactInfo
+    contact_force: jnp.ndarray
+    contact_torque: jnp.ndarray
+    drive: jnp.ndarray
+    turn: jnp.ndarray
+    servo_error: jnp.ndarray
+    windup: jnp.ndarray
+    ped_force: jnp.ndarray
+    transmitted: jnp.ndarray
+
+
+def contact_load(contact: ContactInfo, theta):
+    """The contacts' total force on the robot in W (2,) [N] and its moment about the axle ()
+    [N·m], with the robot at heading ``theta``."""
+    force = jnp.sum(contact.force_world, 0)
+    arm_w = _rotate(theta, contact.point_robot)
+    return force, jnp.sum(_cross(arm_w, contact.force_world))
+
+
+def pedestrian_forces(scenario: Scenarios, state: PlantState, contact: ContactInfo):
+    """(P, 2) total force on each pedestrian in W [N]: the contact's reaction and the stance,
+    which holds them at their anchor and saturates (they step or give way) at ped_max_force."""
+    home, home_velocity = anchor(scenario, state.time)
+    stance = (scenario.ped_stance_stiffness[:, None] * (home - state.ped_position)
+              + scenario.ped_stance_damping[:, None] * (home_velocity - state.ped_velocity))
+    ratio = jnp.sum(stance * stance, -1) / scenario.ped_max_force**2
+    return -contact.force_world + stance / jnp.sqrt(1.0 + ratio)[:, None]
+
+
+def plant_forces(plant: PlantParams, scenario: Scenarios, state: PlantState, command
+                 ) -> PlantForces:
+    """Every force of the model at ``state`` under wheel command (v, ω) (2,) (SPEC §6): what
+    a backend that integrates the bodies itself (:mod:`jaxslide.model.mjx_backend`) applies."""
+    contact = contact_forces(plant, scenario, state)
+    robot = plant.robot
+    force, torque = contact_load(contact, state.pose[2])
+    error = command - state.velocity
+    drive, turn, windup = _servo(plant.servo, robot.mass + robot.rider_mass, robot.yaw_inertia,
+                                 error, state.servo_integral)
+    return PlantForces(contact=contact, contact_force=force, contact_torque=torque, drive=drive,
+                       turn=turn, servo_error=error, windup=windup,
+                       ped_force=pedestrian_forces(scenario, state, contact),
+                       transmitted=transmitted_wrench(plant, contact))
+
+
 def physics_step(plant: PlantParams, scenario: Scenarios, state: PlantState, command, dt):
     """Advance one physics sub-step of length dt [s] under wheel command (v, ω) (2,)."""
     contact = contact_forces(plant, scenario, state)
@@ -256,9 +315,7 @@ def physics_step(plant: PlantParams, scenario: Scenarios, state: PlantState, com
     mass = robot.mass + robot.rider_mass
     theta = state.pose[2]
     heading = jnp.stack([jnp.cos(theta), jnp.sin(theta)])
-    force = jnp.sum(contact.force_world, 0)
-    arm_w = _rotate(theta, contact.point_robot)
-    torque = jnp.sum(_cross(arm_w, contact.force_world))
+    force, torque = contact_load(contact, theta)
     v, w = state.velocity[0], state.velocity[1]
     error = command - state.velocity
     drive, turn, windup = _servo(servo, mass, robot.yaw_inertia, error, state.servo_integral)
@@ -268,12 +325,7 @@ def physics_step(plant: PlantParams, scenario: Scenarios, state: PlantState, com
     w = w + dt * (turn + torque) / robot.yaw_inertia
     pose = state.pose + dt * jnp.stack([v * heading[0], v * heading[1], w])
 
-    home, home_velocity = anchor(scenario, state.time)
-    stance = (scenario.ped_stance_stiffness[:, None] * (home - state.ped_position)
-              + scenario.ped_stance_damping[:, None] * (home_velocity - state.ped_velocity))
-    # A person's stance force saturates (they step or give way): smooth cap at ped_max_force.
-    ratio = jnp.sum(stance * stance, -1) / scenario.ped_max_force**2
-    ped_force = -contact.force_world + stance / jnp.sqrt(1.0 + ratio)[:, None]
+    ped_force = pedestrian_forces(scenario, state, contact)
     ped_velocity = state.ped_velocity + dt * ped_force / scenario.ped_mass[:, None]
     ped_position = state.ped_position + dt * ped_velocity
 
