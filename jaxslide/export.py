@@ -22,25 +22,16 @@ from jaxslide_runtime import bundle as rt_bundle
 from jaxslide_runtime import sliding_ds as rt
 
 from jaxslide.config import ConfigError, check_gains, controller_from_dict
+from jaxslide.config.read import read_json_object
 from jaxslide.control.sliding_ds import SlidingDSGains
 
 #: Estimator names ``--estimator`` takes besides a weights file.
 NAMED_ESTIMATORS = ("ideal", "raw")
 
 
-def _read_json(path: Path, what: str) -> dict:
-    try:
-        data = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise ConfigError(f"{path}: not a readable {what} ({e})") from None
-    if not isinstance(data, dict):
-        raise ConfigError(f"{path}: a {what} is a JSON object, got {type(data).__name__}")
-    return data
-
-
 def read_gains(path: Path) -> SlidingDSGains:
     """The gains of ``gains.json`` (every SPEC §4 gain by name), checked against their ranges."""
-    table = _read_json(path, "gains file (gains.json from jaxslide tune)")
+    table = read_json_object(path, "gains file (gains.json from jaxslide tune)")
     known = {f.name for f in dataclasses.fields(SlidingDSGains)}
     unknown = sorted(set(table) - known)
     if unknown:
@@ -114,9 +105,9 @@ def export(gains: str, out: str, estimator: str | None = None, tflite: str | Non
         raise ConfigError("give --estimator or --tflite, not both")
     sliding = read_gains(gains_path)
     run = gains_path.parent
-    config = (_read_json(run / "config.json", "tuning config")
+    config = (read_json_object(run / "config.json", "tuning config")
               if (run / "config.json").is_file() else None)
-    report = (_read_json(run / "report.json", "tuning report")
+    report = (read_json_object(run / "report.json", "tuning report")
               if (run / "report.json").is_file() else None)
     source = (config or {}).get("source", {})
     controller = controller_from_dict(source.get("controller", {}))

@@ -27,7 +27,6 @@ pedestrian positions per frame) and writes through the same matplotlib writers.
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 from pathlib import Path
 from typing import NamedTuple
@@ -35,6 +34,7 @@ from typing import NamedTuple
 import numpy as np
 
 from jaxslide.config import ConfigError, RunConfig, run_config_from_dict
+from jaxslide.config.read import read_json_object
 from jaxslide.config.run import RUN_TABLES
 from jaxslide.control.smooth import MODES
 
@@ -63,16 +63,6 @@ class RunSource(NamedTuple):
 
     run: RunConfig
     gains: str
-
-
-def _read_json(path: Path, what: str) -> dict:
-    try:
-        data = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise ConfigError(f"{path}: not a readable {what} ({e})") from None
-    if not isinstance(data, dict):
-        raise ConfigError(f"{path}: a {what} is a JSON object, got {type(data).__name__}")
-    return data
 
 
 def _source_tables(config: dict, path: Path) -> dict:
@@ -104,7 +94,7 @@ def load_run(run_dir: str | Path) -> RunSource:
                 if gains_path.is_file() else
                 f"it has no {CONFIG_FILE} (written by jaxslide simulate and jaxslide tune)")
         raise FileNotFoundError(f"RUN {run_dir}: {tail}")
-    config = _read_json(config_path, "run's config.json")
+    config = read_json_object(config_path, "run's config.json")
     source = _source_tables(config, config_path)
     tuned = gains_path.is_file()
     try:

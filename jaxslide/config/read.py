@@ -1,8 +1,10 @@
 """The one reader of config files: TOML bytes on disk → a dict, or one ConfigError line that
-names the file."""
+names the file; and of the JSON objects a run folder holds (its config.json, gains.json,
+report.json)."""
 
 from __future__ import annotations
 
+import json
 import tomllib
 from pathlib import Path
 from typing import Any, Callable, TypeVar
@@ -38,6 +40,19 @@ def read_toml(path: str | Path) -> dict[str, Any]:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{path}: not valid TOML: {e}") from None
+
+
+def read_json_object(path: str | Path, what: str) -> dict[str, Any]:
+    """The JSON object in ``path`` (``what`` names the file in the errors: "tuning report"),
+    or one ConfigError line: unreadable, not JSON, or not an object."""
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ConfigError(f"{path}: not a readable {what} ({e})") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: a {what} is a JSON object, got {type(data).__name__}")
+    return data
 
 
 def load(path: str | Path, parse: Callable[..., T], **kwargs) -> T:
