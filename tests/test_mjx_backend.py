@@ -13,6 +13,7 @@ from jaxslide.control.sliding_ds import ControllerParams
 from jaxslide.model import mjx_backend
 from jaxslide.model.params import PlantParams
 from jaxslide.simulate import SimConfig, SimParams, simulate
+from jaxslide.tune.sensitivity import as_float64
 from tests.conftest import head_on_scenarios
 
 mujoco = pytest.importorskip("mujoco")
@@ -105,9 +106,7 @@ def test_mjx_gradient_through_an_impact_matches_central_differences():
     """d (soft force RMS, peak force) / d (F_n, M), smooth mode, float64, a 1 m/s impact: the
     forward-mode derivative against central differences of the same compiled function."""
     with jax.enable_x64(True):
-        scenarios = jax.tree_util.tree_map(
-            lambda x: np.asarray(x, np.float64) if np.issubdtype(np.asarray(x).dtype, np.floating)
-            else x, head_on_scenarios([1.0], approach_time=0.2))
+        scenarios = as_float64(head_on_scenarios([1.0], approach_time=0.2))
         config = SimConfig(horizon=1.0, backend="mjx")
 
         def metrics(gains):

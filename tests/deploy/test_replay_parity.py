@@ -19,6 +19,7 @@ import pytest
 from jaxslide import replay
 from jaxslide.model.scenarios import BEHAVIOURS, ScenarioConfig, generate_scenarios
 from jaxslide.simulate import SimConfig, SimParams
+from jaxslide.tune.sensitivity import as_float64
 from tests.conftest import reference_dir
 
 #: Largest difference of a runtime command from the float64 simulator's [m/s, rad/s].
@@ -51,9 +52,7 @@ def test_replay_matches_float64_simulation(estimator):
         params = dataclasses.replace(params, estimator=lstm_weights())
     config = SimConfig(horizon=HORIZON, estimator=estimator)
     with jax.enable_x64(True):
-        scenarios64 = jax.tree_util.tree_map(
-            lambda x: np.asarray(x, np.float64) if np.issubdtype(np.asarray(x).dtype, np.floating)
-            else x, scenarios)
+        scenarios64 = as_float64(scenarios)
         trajectory = replay.record(params, scenarios64, config)
     bundle = replay.runtime_bundle(params, estimator)
     offsets = replay.sensor_offsets(params, scenarios64)
