@@ -254,19 +254,16 @@ class Runtime:
             return WheelCommand(float(command[0]), float(command[1]), RuntimeFault.CONTROLLER,
                                 False, 0.0, 0.0, np.zeros(3))
         self._state = state
-        contact = sliding_ds.estimate_contact(estimate, self.params.geometry)
-        force = contact.force_magnitude if contact.valid else 0.0
         return WheelCommand(float(command[0]), float(command[1]), RuntimeFault.NONE,
-                            _is_active(self.params, state, force), float(force),
-                            float(contact.contact_angle), estimate)
+                            _is_active(self.params, state), float(state.contact_force),
+                            float(state.contact_angle), estimate)
 
 
-def _is_active(params, state, force: float) -> bool:
-    """Whether the controller acted on the contact this step (for the log)."""
+def _is_active(params, state) -> bool:
+    """Whether the controller acted on the contact this step (for the log): the freeze latch,
+    never for ``none``, else the law's activation (F_c > F_a, or the hysteresis latch)."""
     if params.kind == "freeze":
         return bool(state.frozen)
     if params.kind == "none":
         return False
-    if params.hysteresis:
-        return bool(state.active)
-    return force > params.sliding.activation_force
+    return bool(state.active)

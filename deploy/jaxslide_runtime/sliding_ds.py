@@ -192,6 +192,8 @@ class ControllerState:
     normal_speed: admittance-baseline normal speed state [m/s]
     fault: the last step saw a non-finite input (or overflowed) and returned the safe command;
         runtime only, the JAX state has no such field
+    contact_force, contact_angle: the last step's F_c [N] (0 without a contact) and γ [rad],
+        as the law used them; runtime only (the log reports them)
     """
 
     command: np.ndarray
@@ -199,6 +201,8 @@ class ControllerState:
     frozen: bool = False
     normal_speed: float = 0.0
     fault: bool = False
+    contact_force: float = 0.0
+    contact_angle: float = 0.0
 
 
 def init_controller_state(command) -> ControllerState:
@@ -537,5 +541,6 @@ def controller_step(params: ControllerParams, state: ControllerState, wrench, no
         return _fail(params, state)
     command = np.array((v, w))
     new_state = ControllerState(command=command, active=bool(active), frozen=bool(frozen),
-                                normal_speed=normal_speed, fault=False)
+                                normal_speed=normal_speed, fault=False,
+                                contact_force=contact_force, contact_angle=gamma)
     return new_state, command.copy()
