@@ -4,6 +4,7 @@ the loop) and SIGKILL of the loop process (the supervisor zeroes, disables and l
 
 from __future__ import annotations
 
+import math
 import os
 import signal
 import subprocess
@@ -19,7 +20,8 @@ import test_loop  # noqa: E402  (the Protocol-level fakes)
 from jaxslide_runtime import cli  # noqa: E402
 from jaxslide_runtime.clock import SteppedClock  # noqa: E402
 from jaxslide_runtime.log import FLUSH_INTERVAL, LogWriter, read_log  # noqa: E402
-from test_loop import FakeNominal, FakeRuntime, FakeSensor, FakeWheels, fake_bundle  # noqa: E402
+from test_loop import (PERIOD, QOLO_LIMITS, FakeNominal, FakeRuntime, FakeSensor,  # noqa: E402
+                       FakeWheels, fake_bundle)
 
 TESTS = os.path.dirname(os.path.abspath(__file__))
 DEPLOY = os.path.abspath(os.path.join(TESTS, "..", "..", "deploy"))
@@ -27,6 +29,11 @@ DEPLOY = os.path.abspath(os.path.join(TESTS, "..", "..", "deploy"))
 WAIT = 30.0
 #: Slack on the kill test's time bound [s] (scheduling on a shared 2-core machine).
 KILL_SLACK = 0.3
+#: The supervised runs' nominal speed [m/s], and the ACTIVE cycles the process tests wait
+#: for: the ramp from rest to it at Qolo's acceleration limit (0.3 / (2 m/s² · 5 ms) = 30
+#: periods) and 10 more, so the loop is moving at that speed when it is signalled.
+NOMINAL_SPEED = 0.3
+MOVING_CYCLES = math.ceil(NOMINAL_SPEED / (QOLO_LIMITS.max_acceleration * PERIOD)) + 10
 
 
 def run_main(argv, capsys):
@@ -212,7 +219,7 @@ def start_supervised(tmp_path):
     return proc, tmp_path / "run.jsonl", wheels
 
 
-def wait_active(proc, log_path, cycles=20):
+def wait_active(proc, log_path, cycles=MOVING_CYCLES):
     deadline = time.monotonic() + WAIT
     while time.monotonic() < deadline:
         assert proc.poll() is None, proc.stderr.read()
