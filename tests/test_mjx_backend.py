@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from jaxslide.control.sliding_ds import ControllerParams
-from jaxslide.model import mjx_backend
+from jaxslide.model import mjx_backend, planar
+from jaxslide.model.mujoco_c import MujocoPlant
 from jaxslide.model.params import PlantParams
 from jaxslide.simulate import SimConfig, SimParams, simulate
 from jaxslide.tune.sensitivity import as_float64
@@ -19,8 +20,16 @@ from tests.conftest import head_on_scenarios
 mujoco = pytest.importorskip("mujoco")
 
 #: MJX against MuJoCo C, float64, same model and applied forces: largest state difference
-#: [m, rad, m/s, rad/s] over the run.
+#: [m, rad, m/s, rad/s] and F/T sensor difference [N, N·m] over the run.
 C_STATE_ATOL = 1e-9
+C_SENSOR_ATOL = 1e-6
+#: The mount's settled reading against the planar model's transmitted wrench (relative, and
+#: absolute for the channels that are zero) [-, N]: the shell turns on its mount under M_z
+#: (M_z / (k r_b²) = 2.4e-4 rad at 5 N·m) and the sensor's axes with it, so the reading is
+#: rotated by as much. Its mean delay against the lag τ (exactly τ = c / k in continuous time;
+#: the Euler step's discretisation) [-].
+STEADY_RTOL, STEADY_ATOL = 1e-3, 1e-6
+LAG_RTOL = 0.05
 #: MJX against the planar backend on Experiment A (they differ by design: the MJX base may
 #: slip sideways against its tyres' lateral damping, the planar unicycle cannot; see
 #: jaxslide/model/mjx_backend.py): peak force (relative), mean and std of the sliding force
@@ -35,37 +44,92 @@ GRAD_RTOL = 2e-3
 FD_STEP = 1e-4
 
 
-def test_mjx_matches_mujoco_c_state_by_state():
-    """The backend's MJCF stepped by MJX and by mj_step under the same generalised forces (a
-    push on the base, a turn, forces on the pedestrians), with the same per-scenario masses."""
-    n, dt, steps = 2, 1.25e-3, 400
-    rng = np.random.default_rng(0)
-    forces = rng.normal(0, 40, (steps, 3 + 2 * n)).cumsum(0) / 10
-    masses = np.array([55.0, 80.0, 30.0])
-    model = mujoco.MjModel.from_xml_string(mjx_backend.qolo_mjcf(n, dt))
-    model.body_mass[1], model.body_mass[3:] = masses[0], masses[1:]
-    data = mujoco.MjData(model)
-    # The C engine keeps the mass matrix of "simple" bodies (slide joints only) as constants
-    # computed at load: after changing a mass it needs mj_setConst (MJX computes it each step).
-    mujoco.mj_setConst(model, data)
-    data.qvel[:] = [0.8, 0.0, 0.2, -0.3, 0.1, 0.0, 0.4]
-    expected = []
-    for f in forces:
-        data.qfrc_applied[:] = f
-        mujoco.mj_step(model, data)
-        expected.append(np.concatenate([data.qpos, data.qvel]))
+def test_mjx_matches_mujoco_c_state_by_state_and_sensor_by_sensor():
+    """One impact (1 m/s into a static adult, 30° off-centre, a 50 kg rider, contact 5 cm
+    above the sensor origin) stepped by the MJX backend and by MuJoCo C (:class:`MujocoPlant`:
+    the same MJCF, plant values and applied forces, ``mj_step``) under the same wheel commands:
+    every qpos, qvel, F/T sensor value and servo integral, every sub-step."""
+    dt, steps = 1.25e-3, 640
+    commands = np.stack([np.linspace(1.0, 0.2, steps), np.linspace(0.0, 0.4, steps)], -1)
     with jax.enable_x64(True):
-        mx = mjx_backend.mjx.put_model(model)
-        d = mjx_backend.mjx.make_data(mx).replace(
-            qvel=jnp.array([0.8, 0.0, 0.2, -0.3, 0.1, 0.0, 0.4]))
+        plant = PlantParams()
+        plant = plant.replace(robot=plant.robot.replace(rider_mass=50.0),
+                              sensor=plant.sensor.replace(contact_height=0.05))
+        plant = as_float64(plant)
+        one = jax.tree_util.tree_map(lambda x: x[0],
+                                     as_float64(head_on_scenarios([1.0], approach_time=0.1)))
+        c = MujocoPlant(plant, one, dt)
+        expected = []
+        for u in commands:
+            c.step(u)
+            expected.append(c.state())
 
-        def body(d, f):
-            d = mjx_backend.mjx.step(mx, d.replace(qfrc_applied=f))
-            return d, jnp.concatenate([d.qpos, d.qvel])
+        def body(state, u):
+            state = mjx_backend.step(plant, one, state, u, dt)
+            d = state.data
+            return state, jnp.concatenate([d.qpos, d.qvel, state.sensor, state.servo_integral])
 
-        _, got = jax.jit(lambda d: jax.lax.scan(body, d, jnp.asarray(forces)))(d)
-    np.testing.assert_allclose(np.asarray(got), np.array(expected), rtol=0, atol=C_STATE_ATOL)
-    assert np.abs(np.array(expected)[-1, :2]).max() > 0.2  # the bodies did move
+        _, got = jax.jit(lambda s, u: jax.lax.scan(body, s, u))(
+            mjx_backend.init(plant, one), jnp.asarray(commands))
+    expected, got = np.array(expected), np.asarray(got)
+    nq = c.model.nq
+    np.testing.assert_allclose(got[:, :2 * nq], expected[:, :2 * nq], rtol=0, atol=C_STATE_ATOL)
+    np.testing.assert_allclose(got[:, 2 * nq:2 * nq + 6], expected[:, 2 * nq:2 * nq + 6],
+                               rtol=0, atol=C_SENSOR_ATOL)
+    np.testing.assert_allclose(got[:, -2:], expected[:, -2:], rtol=0, atol=C_STATE_ATOL)
+    # It was an impact: the sensor read over 100 N, and the contact height gave a moment.
+    assert np.abs(expected[:, 2 * nq:2 * nq + 3]).max() > 100.0
+    assert np.abs(expected[:, 2 * nq + 3:2 * nq + 5]).max() > 5.0
+
+
+def test_the_mount_reads_the_planar_models_transmitted_wrench_in_steady_state():
+    """A constant contact held on the shell (γ = 0.6 rad, 5 cm above the sensor origin, friction
+    along the surface), the base made immovable: MuJoCo's F/T sensor settles at the planar
+    model's transmitted wrench (1 - α) F, (1 - α - α_moment sin²γ) M_z, with the lever-arm
+    moments M_xS = h F_yS, M_yS = -h F_xS; and it rises with the sensor's lag τ (its mean delay
+    is τ within :data:`LAG_RTOL`)."""
+    plant = PlantParams()
+    plant = plant.replace(sensor=plant.sensor.replace(contact_height=0.05))
+    sensor, geo = plant.sensor, plant.geometry
+    gamma, fn, ft = 0.6, 120.0, 25.0
+    one = jax.tree_util.tree_map(lambda x: x[0], head_on_scenarios([1.0]))
+    c = MujocoPlant(plant, one, 1.25e-3)
+    c.model.body_mass[1], c.model.body_inertia[1] = 1e9, 1e9  # the base does not move
+    mujoco.mj_setConst(c.model, c.data)
+    c.data.qpos[:3] = 0.0  # R = W: the contact below is written in R
+    c.data.qvel[:] = 0.0
+    contact = planar.ContactInfo(
+        normal_force=jnp.array([fn]), friction_force=jnp.array([ft]), angle=jnp.array([gamma]),
+        penetration=jnp.array([0.01]), on_arc=jnp.array([1.0]),
+        force_world=(-fn * jnp.array([[np.cos(gamma), np.sin(gamma)]])
+                     + ft * jnp.array([[-np.sin(gamma), np.cos(gamma)]])),
+        point_robot=jnp.array([[geo.offset + geo.radius * np.cos(gamma),
+                                geo.radius * np.sin(gamma)]]))
+    transmitted = np.asarray(planar.transmitted_wrench(plant, contact))
+    # The shell's share of that contact, as applied_forces builds it (its test is the C/MJX one).
+    bypass = float(planar.bumper_bypass(sensor, gamma, fn))
+    f = (1.0 - bypass) * np.asarray(contact.force_world[0])
+    lever = geo.radius * np.array([np.cos(gamma), np.sin(gamma)])
+    mz = (1.0 - bypass - sensor.bypass_moment * np.sin(gamma) ** 2) * (
+        lever[0] * contact.force_world[0, 1] - lever[1] * contact.force_world[0, 0])
+    h = sensor.contact_height
+    times, readings = [], []
+    sensor_wrench = jax.jit(mjx_backend.sensor_wrench)
+    for _ in range(800):
+        c.data.xfrc_applied[2] = [f[0], f[1], 0.0, -h * f[1], h * f[0], float(mz)]
+        mujoco.mj_forward(c.model, c.data)
+        readings.append(np.asarray(sensor_wrench(plant, c.data.qpos, c.data.qvel,
+                                                 c.data.sensordata), np.float64))
+        times.append(c.data.time)
+        mujoco.mj_Euler(c.model, c.data)
+    reading = readings[-1]
+    expected = np.array([transmitted[0], transmitted[1], 0.0, h * transmitted[1],
+                         -h * transmitted[0], transmitted[2]])
+    np.testing.assert_allclose(reading, expected, rtol=STEADY_RTOL, atol=STEADY_ATOL)
+    # The mean delay ∫ (1 - y / y∞) dt of k / (m s² + c s + k) is c / k = τ exactly.
+    rise = np.array(readings)[:, 1] / reading[1]
+    delay = np.sum(1.0 - rise) * c.timestep
+    assert abs(delay - sensor.lag) < LAG_RTOL * sensor.lag
 
 
 #: A rider's mass [kg] (SPEC §1), for the run whose masses are written into the model.

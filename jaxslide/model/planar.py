@@ -189,12 +189,31 @@ def sensor_output(sensor: BumperSensor, geometry: BumperGeometry, lagged, normal
     offset: (..., 6) [N, N·m];  noise: (..., 6) standard-normal draws → (..., 6).
     """
     fx, fy, mz = lagged[..., 0], lagged[..., 1], lagged[..., 2]
-    leak = sensor.crosstalk * normal_force
-    arm_leak = sensor.crosstalk * geometry.radius * normal_force
+    leak, arm_leak = _leaks(sensor, geometry, normal_force)
     wrench = jnp.stack([fx, fy, leak, arm_leak + height * fy, arm_leak - height * fx, mz], -1)
-    scale = jnp.array([1.0, 1.0, 1.0, 0.0, 0.0, 0.0]) * sensor.force_noise + jnp.array(
+    return wrench + offset + noise_scale(sensor) * noise
+
+
+def _leaks(sensor: BumperSensor, geometry: BumperGeometry, normal_force):
+    """The cross-talk of a normal force f_n [N]: c f_n on F_z [N] and c r_b f_n on M_x, M_y
+    [N·m]."""
+    return (sensor.crosstalk * normal_force,
+            sensor.crosstalk * geometry.radius * normal_force)
+
+
+def crosstalk(sensor: BumperSensor, geometry: BumperGeometry, normal_force):
+    """(..., 6) the sensor's cross-talk: a fraction of the normal force f_n (...) [N] leaks
+    into F_z, M_x / r_b and M_y / r_b (zero on F_x, F_y, M_z) [N, N·m]."""
+    leak, arm_leak = _leaks(sensor, geometry, normal_force)
+    zero = jnp.zeros_like(leak)
+    return jnp.stack([zero, zero, leak, arm_leak, arm_leak, zero], -1)
+
+
+def noise_scale(sensor: BumperSensor):
+    """(6,) the white noise's standard deviation per channel: ``force_noise`` on the forces,
+    ``moment_noise`` on the moments [N, N·m]."""
+    return jnp.array([1.0, 1.0, 1.0, 0.0, 0.0, 0.0]) * sensor.force_noise + jnp.array(
         [0.0, 0.0, 0.0, 1.0, 1.0, 1.0]) * sensor.moment_noise
-    return wrench + offset + scale * noise
 
 
 def transmitted_wrench(plant: PlantParams, contact: ContactInfo):
@@ -343,14 +362,24 @@ def observe(plant: PlantParams, scenario: Scenarios, state: PlantState, noise) -
     M_z); the reading gets them scaled by the sensor's noise levels, and the rigid-bumper
     wrench the same (F_x, F_y, M_z) noise as ``wrench_noise``.
     """
-    sensor = plant.sensor
     contact = contact_forces(plant, scenario, state)
+    wrench = sensor_reading(plant, scenario, state, contact, noise)
+    return observation(plant, state, contact, wrench,
+                       plant.sensor.offset_scale * scenario.sensor_offset, noise)
+
+
+def observation(plant: PlantParams, state: PlantState, contact: ContactInfo, wrench, offset,
+                noise) -> Observation:
+    """The :class:`Observation` of ``state`` with its ``contact``, the F/T reading ``wrench``
+    (6,) and its ``offset`` (6,), and the noise draws (6,) of the sample (the rigid-bumper
+    wrench gets the reading's (F_x, F_y, M_z) noise as ``wrench_noise``): shared by the
+    backends that read the sensor their own way."""
+    sensor = plant.sensor
     wrench_noise = jnp.stack([noise[0], noise[1], noise[5]]) * jnp.stack(
         [sensor.force_noise, sensor.force_noise, sensor.moment_noise])
     return Observation(
         time=state.time, pose=state.pose, velocity=state.velocity,
-        wrench=sensor_reading(plant, scenario, state, contact, noise),
-        offset=sensor.offset_scale * scenario.sensor_offset,
+        wrench=wrench, offset=offset,
         true_wrench=rigid_wrench(plant, contact), wrench_noise=wrench_noise,
         ped_force=contact.normal_force, on_arc=contact.on_arc, contact_angle=contact.angle,
         ped_position=state.ped_position, ped_velocity=state.ped_velocity)

@@ -1,0 +1,103 @@
+"""MuJoCo's C engine stepping the MJX backend's model: one scenario, one sub-step at a time.
+
+:class:`MujocoPlant` is the same MJCF (:func:`jaxslide.model.mjx_backend.qolo_mjcf`), the same
+plant values written into it (:func:`~jaxslide.model.mjx_backend.set_plant_c`), the same
+applied forces (:func:`~jaxslide.model.mjx_backend.applied_forces`) and the same sensor path
+(:func:`~jaxslide.model.mjx_backend.sensor_wrench`) as ``SimConfig(backend="mjx")``, integrated
+by MuJoCo C instead of MJX: per sub-step the forces from the current state (jitted JAX),
+``mj_forward`` (which fills the force/torque sensors), the sensor path's wrench from that
+pass, then ``mj_Euler`` (``mj_forward`` then ``mj_Euler`` is ``mj_step`` for this model's Euler
+integrator). It is what a user without jaxslide would write around MuJoCo, and the plant the
+hardware-in-the-loop harness steps in real time (``jaxslide hil --plant mujoco``); the tests
+hold the MJX backend to it state by state and sensor by sensor.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxslide.model import mjx_backend
+from jaxslide.model.backend import Observation
+from jaxslide.model.params import PlantParams
+from jaxslide.model.scenarios import Scenarios
+
+mujoco = mjx_backend.mujoco
+
+
+@jax.jit
+def _applied(plant: PlantParams, scenario: Scenarios, qpos, qvel, time, wrench, servo_integral,
+             command) -> mjx_backend.Applied:
+    view = mjx_backend.planar_view(qpos, qvel, time, wrench, servo_integral)
+    return mjx_backend.applied_forces(plant, scenario, view, qvel[:2], command)
+
+
+_sensor_wrench = jax.jit(mjx_backend.sensor_wrench)
+
+
+@jax.jit
+def _observe(plant: PlantParams, scenario: Scenarios, qpos, qvel, time, wrench, servo_integral,
+             noise) -> Observation:
+    state = mjx_backend.MjxState(data=_Data(qpos, qvel, time), sensor=wrench,
+                                 servo_integral=servo_integral)
+    return mjx_backend.observe(plant, scenario, state, noise)
+
+
+class _Data:
+    """The fields of MJX ``Data`` that :func:`jaxslide.model.mjx_backend.observe` reads."""
+
+    def __init__(self, qpos, qvel, time):
+        self.qpos, self.qvel, self.time = qpos, qvel, time
+
+
+class MujocoPlant:
+    """One scenario (a :class:`Scenarios` without batch axis) on the C engine, from the MJX
+    backend's initial state (:func:`jaxslide.model.mjx_backend.init`).
+
+    ``step(command)`` advances one physics sub-step of the model's timestep under the wheel
+    command (v, ω) (2,) [m/s, rad/s]; ``observe(noise)`` is the backend's :class:`Observation`
+    of the current state (``noise``: (6,) standard-normal draws of the sensor's noise). The
+    engine is float64; the JAX functions run in the precision JAX is configured for.
+    """
+
+    def __init__(self, plant: PlantParams, scenario: Scenarios, timestep: float):
+        n = scenario.ped_position.shape[0]
+        self.model = mujoco.MjModel.from_xml_string(mjx_backend.qolo_mjcf(n, timestep))
+        self.data = mujoco.MjData(self.model)
+        mjx_backend.set_plant_c(self.model, self.data, plant, scenario.ped_mass)
+        self.plant, self.scenario = plant, scenario
+        start = mjx_backend.init(plant, scenario)
+        self.data.qpos[:] = np.asarray(start.data.qpos, np.float64)
+        self.data.qvel[:] = np.asarray(start.data.qvel, np.float64)
+        self.sensor = np.asarray(start.sensor, np.float64)
+        self.servo_integral = np.asarray(start.servo_integral, np.float64)
+
+    @property
+    def timestep(self) -> float:
+        return float(self.model.opt.timestep)
+
+    def _args(self):
+        d = self.data
+        return (self.plant, self.scenario, d.qpos, d.qvel, d.time, self.sensor,
+                self.servo_integral)
+
+    def step(self, command) -> None:
+        applied = _applied(*self._args(), jnp.asarray(command))
+        m, d = self.model, self.data
+        d.qfrc_applied[:] = np.asarray(applied.qfrc, np.float64)
+        d.xfrc_applied[:] = np.asarray(applied.xfrc, np.float64)
+        mujoco.mj_forward(m, d)
+        self.sensor = np.asarray(_sensor_wrench(self.plant, d.qpos, d.qvel, d.sensordata),
+                                 np.float64)
+        mujoco.mj_Euler(m, d)
+        self.servo_integral = self.servo_integral + self.timestep * np.asarray(
+            applied.servo_rate, np.float64)
+
+    def observe(self, noise) -> Observation:
+        return _observe(*self._args(), jnp.asarray(noise))
+
+    def state(self) -> np.ndarray:
+        """(nq + nv + 6 + 2,) qpos, qvel, the sensor path's wrench and the servo integrals."""
+        d = self.data
+        return np.concatenate([d.qpos, d.qvel, self.sensor, self.servo_integral])
