@@ -106,23 +106,16 @@ def test_the_mount_reads_the_planar_models_transmitted_wrench_in_steady_state():
         point_robot=jnp.array([[geo.offset + geo.radius * np.cos(gamma),
                                 geo.radius * np.sin(gamma)]]))
     transmitted = np.asarray(planar.transmitted_wrench(plant, contact))
-    # The shell's share of that contact, as applied_forces builds it (its test is the C/MJX one).
-    bypass = float(planar.bumper_bypass(sensor, gamma, fn))
-    f = (1.0 - bypass) * np.asarray(contact.force_world[0])
-    lever = geo.radius * np.array([np.cos(gamma), np.sin(gamma)])
-    mz = (1.0 - bypass - sensor.bypass_moment * np.sin(gamma) ** 2) * (
-        lever[0] * contact.force_world[0, 1] - lever[1] * contact.force_world[0, 0])
-    h = sensor.contact_height
-    times, readings = [], []
+    shell = np.asarray(mjx_backend.shell_wrench(plant, contact, 0.0), np.float64)
+    readings = []
     sensor_wrench = jax.jit(mjx_backend.sensor_wrench)
     for _ in range(800):
-        c.data.xfrc_applied[2] = [f[0], f[1], 0.0, -h * f[1], h * f[0], float(mz)]
+        c.data.xfrc_applied[2] = shell
         mujoco.mj_forward(c.model, c.data)
         readings.append(np.asarray(sensor_wrench(plant, c.data.qpos, c.data.qvel,
                                                  c.data.sensordata), np.float64))
-        times.append(c.data.time)
         mujoco.mj_Euler(c.model, c.data)
-    reading = readings[-1]
+    reading, h = readings[-1], sensor.contact_height
     expected = np.array([transmitted[0], transmitted[1], 0.0, h * transmitted[1],
                          -h * transmitted[0], transmitted[2]])
     np.testing.assert_allclose(reading, expected, rtol=STEADY_RTOL, atol=STEADY_ATOL)

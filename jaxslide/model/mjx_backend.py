@@ -264,18 +264,14 @@ class Applied(NamedTuple):
     servo_rate: jnp.ndarray
 
 
-def applied_forces(plant: PlantParams, scenario, view: planar.PlantState, base_velocity,
-                   command) -> Applied:
-    """Every force of the model at the planar ``view`` of the state, under the wheel command
-    (v, ω) (2,), split between the shell and the base as the module docstring says.
-    base_velocity: (2,) the base's velocity in W (``qvel[:2]``; the view keeps only its part
-    along the heading) [m/s]."""
-    forces = planar.plant_forces(plant, scenario, view, command)
-    contact, sensor, geo = forces.contact, plant.sensor, plant.geometry
-    theta = view.pose[2]
-    heading = jnp.stack([jnp.cos(theta), jnp.sin(theta)])
-    side = jnp.stack([-heading[1], heading[0]])
-    # Through the shell: per contact, the fraction the sensor carries, applied at the contact.
+def shell_wrench(plant: PlantParams, contact: planar.ContactInfo, theta):
+    """(6,) the Cartesian wrench in W (force; torque about the bumper centre, the shell's centre
+    of mass) that the contacts put through the shell, the robot at heading ``theta`` [rad]: of
+    each contact on the sensed arc the part 1 - α(γ, f_n) of its force
+    (:func:`jaxslide.model.planar.bumper_bypass`) and 1 - α - α_moment sin²γ of its moment
+    about the centre, at the contact height ``sensor.contact_height`` above the sensor origin
+    (the moments about x and y of the horizontal force there) [N, N·m]."""
+    sensor, geo = plant.sensor, plant.geometry
     bypass = planar.bumper_bypass(sensor, contact.angle, contact.normal_force)
     through = (1.0 - bypass) * contact.on_arc  # (P,)
     through_moment = (1.0 - bypass - sensor.bypass_moment * jnp.sin(contact.angle) ** 2
@@ -287,7 +283,22 @@ def applied_forces(plant: PlantParams, scenario, view: planar.PlantState, base_v
                                        - lever[:, 1] * contact.force_world[:, 0]))
     h = sensor.contact_height
     zero = jnp.zeros_like(moment)
-    shell = jnp.stack([force[0], force[1], zero, -h * force[1], h * force[0], moment])
+    return jnp.stack([force[0], force[1], zero, -h * force[1], h * force[0], moment])
+
+
+def applied_forces(plant: PlantParams, scenario, view: planar.PlantState, base_velocity,
+                   command) -> Applied:
+    """Every force of the model at the planar ``view`` of the state, under the wheel command
+    (v, ω) (2,), split between the shell and the base as the module docstring says.
+    base_velocity: (2,) the base's velocity in W (``qvel[:2]``; the view keeps only its part
+    along the heading) [m/s]."""
+    forces = planar.plant_forces(plant, scenario, view, command)
+    theta = view.pose[2]
+    heading = jnp.stack([jnp.cos(theta), jnp.sin(theta)])
+    side = jnp.stack([-heading[1], heading[0]])
+    shell = shell_wrench(plant, forces.contact, theta)
+    force, moment = shell[:2], shell[5]
+    geo = plant.geometry
     # The base: everything else, its moment about the axle (the base joints' origin).
     centre = geo.offset * heading
     shell_about_axle = centre[0] * force[1] - centre[1] * force[0] + moment
