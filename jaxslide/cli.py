@@ -85,6 +85,30 @@ SIMULATE_COLUMNS = ("peak_force", "mean_force", "transient_time", "progress", "f
                     "time_above_quasi_static", "secondary_collisions")
 
 
+def _with_mjcf(sim, mjcf):
+    """``sim`` (SimConfig) on the MJX backend with the robot MJCF ``mjcf`` (``--mjcf``; None:
+    unchanged). The file is read and checked now (SimConfig's own check)."""
+    import dataclasses
+
+    if mjcf is None:
+        return sim
+    return dataclasses.replace(sim, backend="mjx", mjcf=str(Path(mjcf).resolve()))
+
+
+def _record_mjcf(source: dict, sim) -> dict:
+    """The recorded config tables ``source`` with ``sim``'s backend and robot file (so that a
+    run folder re-simulates with the robot it ran, ``--mjcf`` included)."""
+    if sim.mjcf:
+        source.setdefault("simulation", {}).update(backend=sim.backend, mjcf=sim.mjcf)
+    return source
+
+
+def _add_mjcf_argument(parser) -> None:
+    parser.add_argument("--mjcf", metavar="FILE",
+                        help="simulate on the MJX backend with this robot MJCF (the names it "
+                             "needs: README, 'A robot of your own')")
+
+
 def _run_source(config_file) -> dict:
     """The run config file's tables as read, for ``config.json``, with the estimator's files
     (``simulation.estimator_weights``, ``simulation.svr``) made absolute: they are relative to
@@ -96,13 +120,15 @@ def _run_source(config_file) -> dict:
     simulation = source.get("simulation")
     if isinstance(simulation, dict):
         base = Path(config_file).parent
-        for field in ESTIMATOR_FILES:
+        for field in (*ESTIMATOR_FILES, "mjcf"):
             if isinstance(simulation.get(field), str):
                 simulation[field] = str((base / simulation[field]).resolve())
     return json.loads(json.dumps(source, default=str))
 
 
 def _simulate(args) -> int:
+    import dataclasses
+
     import jax
 
     from jaxslide.config import load_run_config
@@ -111,7 +137,8 @@ def _simulate(args) -> int:
     from jaxslide.simulate import simulate
 
     run = load_run_config(args.config)
-    source = _run_source(args.config)
+    run = dataclasses.replace(run, sim=_with_mjcf(run.sim, args.mjcf))
+    source = _record_mjcf(_run_source(args.config), run.sim)
     scenarios = generate_scenarios(run.scenarios)
     result = jax.device_get(simulate(run.params, scenarios, run.sim))
     rows = _summarise(result.metrics, scenarios)
@@ -209,10 +236,16 @@ def _estimator_import_tflite(args) -> int:
 
 
 def _tune(args) -> int:
+    import dataclasses
+
     from jaxslide.config import load_tune_config, with_overrides
     from jaxslide.tune.tuner import tune
 
     config = with_overrides(load_tune_config(args.config), method=args.method, steps=args.steps)
+    if args.mjcf is not None:
+        run = dataclasses.replace(config.run, sim=_with_mjcf(config.run.sim, args.mjcf))
+        config = dataclasses.replace(config, run=run,
+                                     source=_record_mjcf(dict(config.source), run.sim))
     s = config.settings
     print(f"tuning {', '.join(s.gains)} with {s.method}: {s.steps} steps of "
           f"{config.run.scenarios.count} scenarios, {config.run.sim.horizon} s horizon, "
@@ -238,6 +271,7 @@ def _add_tune_parser(sub):
     tu.add_argument("--resume", action="store_true",
                     help="continue from DIR/checkpoint.npz (same config)")
     tu.add_argument("--no-progress", action="store_true", help="no progress bar")
+    _add_mjcf_argument(tu)
     tu.set_defaults(func=_tune)
 
 
@@ -258,7 +292,8 @@ def _sensitivity(args) -> int:
     scenario_config = run.scenarios
     if args.count is not None:
         scenario_config = dataclasses.replace(scenario_config, count=args.count)
-    sim = dataclasses.replace(run.sim, horizon=args.horizon, record=False, remat=False)
+    sim = dataclasses.replace(_with_mjcf(run.sim, args.mjcf), horizon=args.horizon,
+                              record=False, remat=False)
     params = run.params.replace(controller=run.params.controller.replace(mode=args.mode))
     if params.controller.kind != "sliding_ds":
         print(f"note: controller kind {params.controller.kind!r} does not use every sliding "
@@ -326,6 +361,7 @@ def _add_sensitivity_parser(sub):
     p.add_argument("--per-scenario", action="store_true",
                    help="also write the per-scenario metrics, Jacobians and elasticities")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    _add_mjcf_argument(p)
     p.set_defaults(func=_sensitivity)
 
 
@@ -433,6 +469,7 @@ def build_parser() -> argparse.ArgumentParser:
                      help="run config (default configs/default.toml)")
     sim.add_argument("--out", required=True,
                      help="output directory for metrics.json and config.json")
+    _add_mjcf_argument(sim)
     sim.set_defaults(func=_simulate)
     _add_estimator_parser(sub)
     _add_tune_parser(sub)

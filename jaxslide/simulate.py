@@ -69,6 +69,8 @@ class SimConfig:
     latency_steps: command latency in control periods (sensing + estimation + bus)
     estimator, backend, planner: stage names (:mod:`jaxslide.stages`): the contact estimator,
         the physics backend and the high-level planner
+    mjcf: a robot's MJCF file for ``backend="mjx"`` ("": Qolo's generated model; the contract
+        is in :mod:`jaxslide.model.mjx_backend`), checked when the config is made
     record: also return per-step trajectories (memory ∝ batch × horizon)
     remat: rematerialise each control period in the backward pass (memory ∝ horizon ×
         carry only, at about one extra forward pass)
@@ -80,6 +82,7 @@ class SimConfig:
     estimator: str = "ideal"
     backend: str = "planar"
     planner: str = "linear_ds"
+    mjcf: str = ""
     record: bool = False
     remat: bool = False
     metrics: MetricConfig = MetricConfig()
@@ -87,6 +90,11 @@ class SimConfig:
     def __post_init__(self):
         check_fields("simulation", self, SIMULATION)
         stages.check_names(self.backend, self.planner, self.estimator)
+        if self.mjcf and self.backend != "mjx":
+            raise ValueError(f"simulation.mjcf = {self.mjcf!r} needs backend = 'mjx' (backend is "
+                             f"{self.backend!r})")
+        if self.mjcf:
+            stages.backend_of(self)  # reads and checks the file: its errors come now
 
     def steps(self, time_step: float) -> int:
         return int(round(self.horizon / time_step))
@@ -147,7 +155,7 @@ def start_distance(params: SimParams, scenarios: Scenarios, config: SimConfig) -
 
 def rollout(params: SimParams, scenario: Scenarios, config: SimConfig) -> SimResult:
     """Simulate one scenario (no batch axis). See :func:`simulate`."""
-    backend = stages.get_backend(config.backend)
+    backend = stages.backend_of(config)
     planner = stages.get_planner(config.planner)
     estimator = stages.get_estimator(config.estimator)
     ctrl = params.controller
@@ -267,9 +275,10 @@ def _simulate_on_device(params: SimParams, scenarios: Scenarios, config: SimConf
     return jax.tree_util.tree_map(lambda x: x.reshape((count * size,) + x.shape[2:])[:n], out)
 
 
-@functools.partial(jax.jit, static_argnames=("config",))
 def simulate(params: SimParams, scenarios: Scenarios, config: SimConfig = SimConfig()) -> SimResult:
-    """Run every scenario of the batch (leading axis N) under the same parameters.
+    """Run every scenario of the batch (leading axis N) under the same parameters (jitted;
+    ``simulate.lower`` is the jitted function's). The stages and the parameters are checked
+    first, on the concrete values where they are (:func:`jaxslide.stages.check_stages`).
 
     Returns :class:`SimResult` whose metrics have shape (N,) and, with ``config.record``,
     trajectories of shape (N, T, ...).
@@ -282,6 +291,11 @@ def simulate(params: SimParams, scenarios: Scenarios, config: SimConfig = SimCon
     float rounding (which depends on the batch size, as with the CPU sub-batches).
     """
     stages.check_stages(config, params)
+    return _simulate(params, scenarios, config)
+
+
+@functools.partial(jax.jit, static_argnames=("config",))
+def _simulate(params: SimParams, scenarios: Scenarios, config: SimConfig) -> SimResult:
     mesh = sharding.simulation_mesh()
     devices = sharding.batch_devices(mesh)
     if devices == 1:
@@ -300,3 +314,6 @@ def simulate(params: SimParams, scenarios: Scenarios, config: SimConfig = SimCon
     if padded == n:
         return out
     return jax.tree_util.tree_map(lambda x: x[:n], out)
+
+
+simulate.lower = _simulate.lower

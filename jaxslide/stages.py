@@ -10,6 +10,8 @@ import, such as MJX's: it is imported when first named).
 
 from __future__ import annotations
 
+import importlib
+
 from jaxslide.control import linear_ds
 from jaxslide.control.planner import Planner
 from jaxslide.estimation.estimators import ESTIMATORS, check_estimator_weights, get_estimator
@@ -44,10 +46,17 @@ def get_backend(name: str) -> Backend:
     if name not in backend_names():
         raise ValueError(f"backend must be one of {backend_names()}, got {name!r}")
     if name not in BACKENDS:
-        import importlib
-
         BACKENDS[name] = importlib.import_module(LAZY_BACKENDS[name]).BACKEND
     return BACKENDS[name]
+
+
+def backend_of(config) -> Backend:
+    """The backend a SimConfig names: ``config.backend``, with the robot MJCF file
+    ``config.mjcf`` for ``mjx`` (empty: Qolo's generated model)."""
+    backend = get_backend(config.backend)
+    if config.mjcf:
+        return importlib.import_module(LAZY_BACKENDS["mjx"]).backend_for(config.mjcf)
+    return backend
 
 
 def get_planner(name: str) -> Planner:
@@ -55,6 +64,7 @@ def get_planner(name: str) -> Planner:
 
 
 __all__ = ["BACKENDS", "LAZY_BACKENDS", "PLANNERS", "ESTIMATORS", "backend_names", "get_backend",
+           "backend_of",
            "get_planner", "get_estimator", "check_names", "check_stages"]
 
 
@@ -69,9 +79,12 @@ def check_stages(config, params) -> None:
     """Raise a clear error, before tracing, when ``params`` (SimParams) does not suit the
     stages ``config`` (SimConfig) names: the plant, planner and estimator parameter types."""
     for kind, stage, value, field in (
-            ("backend", get_backend(config.backend), params.plant, "plant"),
+            ("backend", backend_of(config), params.plant, "plant"),
             ("planner", get_planner(config.planner), params.planner, "planner")):
         if not isinstance(value, stage.params_type):
             raise ValueError(f"{kind} {getattr(config, kind)!r} needs SimParams.{field} to be "
                              f"{stage.params_type.__name__}, got {type(value).__name__}")
+    check = backend_of(config).check
+    if check is not None:
+        check(params.plant)
     check_estimator_weights(config.estimator, params.estimator)

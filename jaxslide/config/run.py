@@ -83,17 +83,27 @@ def controller_from_dict(table: dict[str, Any]) -> ControllerParams:
     return ControllerParams(sliding=gains, **kwargs)
 
 
-def simulation_from_dict(table: dict[str, Any]) -> SimConfig:
-    """The [simulation] table, less the estimator's files; SimConfig checks the ranges."""
+def simulation_from_dict(table: dict[str, Any], base: str | Path = ".") -> SimConfig:
+    """The [simulation] table, less the estimator's files; SimConfig checks the ranges and the
+    robot MJCF ``mjcf`` (a path, relative to ``base``, the config file's folder)."""
     table = {k: v for k, v in table.items() if k not in ESTIMATOR_FILES}
     stages = {"estimator": ESTIMATORS, "backend": backend_names(), "planner": PLANNERS}
-    check_unknown("simulation", table, (*SIMULATION, *stages))
+    check_unknown("simulation", table, (*SIMULATION, *stages, "mjcf"))
     kwargs = {k: as_float(v) if not SIMULATION[k].integer else v
               for k, v in table.items() if k in SIMULATION}
     for name, registry in stages.items():
         if name in table:
             kwargs[name] = check_choice("simulation", name, table[name], sorted(registry))
-    return SimConfig(**kwargs)
+    if "mjcf" in table:
+        if not isinstance(table["mjcf"], str) or not table["mjcf"]:
+            raise ConfigError(f"simulation.mjcf: expected a path, got {table['mjcf']!r}")
+        kwargs["mjcf"] = str((Path(base) / table["mjcf"]).resolve())
+    try:
+        return SimConfig(**kwargs)
+    except ValueError as e:
+        if isinstance(e, ConfigError):
+            raise
+        raise ConfigError(f"simulation: {e}") from None
 
 
 def scenario_config_from_dict(table: dict[str, Any]) -> ScenarioConfig:
@@ -147,7 +157,7 @@ def run_config_from_dict(data: dict[str, Any], base: str | Path = ".") -> RunCon
     paths in the config are taken from."""
     check_unknown("config", data, RUN_TABLES)
     scenarios, simulation, controller = (sub_table(data, k, "") for k in RUN_TABLES)
-    sim = simulation_from_dict(simulation)
+    sim = simulation_from_dict(simulation, base)
     weights = estimator_weights_from_dict(simulation, sim.estimator, Path(base))
     return RunConfig(
         params=SimParams(controller=controller_from_dict(controller), estimator=weights),

@@ -14,6 +14,7 @@ What the settings do is described in :mod:`jaxslide.tune.tuner`, which runs the 
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 from typing import Any
 
 from jaxslide.config.read import as_float, load, sub_table
@@ -120,14 +121,15 @@ def objective_from_dict(table: dict[str, Any]) -> Objective:
     return Objective(**kwargs)
 
 
-def tune_config_from_dict(table: dict[str, Any]) -> TuneConfig:
-    """The tune config of a whole file's top-level table (``source`` left empty)."""
+def tune_config_from_dict(table: dict[str, Any], base: str | Path = ".") -> TuneConfig:
+    """The tune config of a whole file's top-level table (``source`` left empty). base: the
+    folder relative file paths in it are taken from."""
     table = dict(table)
     tune_table = sub_table(table, "tune", "")
     objective_table = sub_table(table, "objective", "")
     table.pop("tune", None)
     table.pop("objective", None)
-    run = run_config_from_dict(table)
+    run = run_config_from_dict(table, base)
     if run.params.controller.kind != "sliding_ds":
         raise ConfigError(f"controller.kind = {run.params.controller.kind!r}: the tuner tunes "
                           f"the sliding_ds gains")
@@ -138,7 +140,7 @@ def tune_config_from_dict(table: dict[str, Any]) -> TuneConfig:
 def load_tune_config(path) -> TuneConfig:
     """Read and validate a tune config file; errors name the file and the field."""
     def parse(table):
-        return dataclasses.replace(tune_config_from_dict(table), source=table)
+        return dataclasses.replace(tune_config_from_dict(table, Path(path).parent), source=table)
     return load(path, parse)
 
 

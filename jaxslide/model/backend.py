@@ -70,3 +70,6 @@ class Backend(NamedTuple):
     step: Callable
     #: The type ``SimParams.plant`` must have.
     params_type: type
+    #: ``check(plant)`` raises ValueError, before tracing, when the plant does not suit the
+    #: backend's model (a robot MJCF whose bumper is not where the plant's geometry puts it).
+    check: Callable | None = None

@@ -39,6 +39,25 @@ directly; the shell's 0.9 kg moves on its mount (under a millimetre at 200 N) wh
 model has none of its inertia; the contact geometry is the base's (the mount's deflection is
 not fed back into it).
 
+A robot of one's own (``SimConfig(backend="mjx", mjcf=FILE)``, ``--mjcf FILE``): any MJCF with
+the contract's names (:func:`robot_layout` checks them and says what is missing):
+
+- body ``base``, a child of the worldbody, with exactly the joints ``base_x``, ``base_y``
+  (slides along x, y) and ``base_yaw`` (hinge about z), in that order, at the axle midpoint,
+  its inertial frame aligned with it (its third moment is ``robot.yaw_inertia``);
+- body ``bumper`` inside ``base``, its origin the bumper centre at (l, 0) in the base frame
+  (``geometry.offset``, checked against the plant), optionally on the mount joints
+  ``bumper_x``, ``bumper_y``, ``bumper_yaw`` (slides x, y, hinge z, in that order, stiffness
+  > 0; without them the shell is rigid on its parent and the sensor has no lag);
+- site ``ft_sensor`` on ``bumper`` with the axes of frame S (``xyaxes="0 -1 0 -1 0 0"``);
+  ``force``/``torque`` sensors ``ft_force``/``ft_torque`` on it are added when absent;
+- anything else (wheels, casters, a seat) rides along with its own masses; its joints get no
+  forces. jaxslide sets the timestep, gravity 0 (the motion is planar; the shell's weight is
+  part of the sensor's offset), the Euler integrator and contacts off, and appends the
+  pedestrians (bodies ``pedestrian_<i>`` are its names). The wheel drive is the plant's servo
+  model on the base's joints, not actuators: a file's actuators get zero control. The base
+  body's mass is ``robot.mass + rider_mass`` less the other bodies' and the shell's.
+
 The state is the MJX ``Data`` and the servos' integrator states (:class:`MjxState`). The traced
 plant parameters (the robot's, rider's and shell's masses, the yaw inertia, the lag) and each
 scenario's pedestrian masses are written into the model at every step (:func:`with_plant`).
@@ -47,8 +66,10 @@ scenario's pedestrian masses are written into the model at every step (:func:`wi
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import functools
 import io
+from pathlib import Path
 from typing import NamedTuple
 
 import jax
@@ -71,27 +92,36 @@ LATERAL_DAMPING = 9000.0
 #: Stiffness of the bumper's mount in x and y [N/m]: the shell deflects 0.5 mm under 100 N (an
 #: F/T sensor is far stiffer; the mount's compliance is the padding's and the screws'). With the
 #: 0.9 kg shell its natural frequency is 75 Hz, ω dt = 0.59 at the 1.25 ms physics step (the
-#: explicit stiffness needs ω dt < 2); with damping τ k the slow pole is within 6 % of 1 / τ.
+#: explicit stiffness needs ω dt < 2). In yaw, r_b² times it.
 MOUNT_STIFFNESS = 2.0e5
-#: Joint names of the MJCF contract, in the order of ``qpos``: the base, then the mount.
+#: The MJCF contract's names (README, "A robot of your own"): the base's planar joints in W
+#: (slide x, slide y, hinge z), the mount's (optional; in the bumper's parent frame), the bodies,
+#: the F/T site and the sensors jaxslide reads (added when the file has none).
 BASE_JOINTS = ("base_x", "base_y", "base_yaw")
 BUMPER_JOINTS = ("bumper_x", "bumper_y", "bumper_yaw")
 BASE_BODY, BUMPER_BODY, SENSOR_SITE = "base", "bumper", "ft_sensor"
 FORCE_SENSOR, TORQUE_SENSOR = "ft_force", "ft_torque"
-#: Body indices of the generated model: world 0, base 1, bumper 2, pedestrians 3, 4, …
-_BASE, _BUMPER, _FIRST_PEDESTRIAN = 1, 2, 3
-#: Degrees of freedom: the base's 3, the mount's 3, then 2 per pedestrian.
-_PED_DOF = 6
+#: The axes a joint of the contract must have, in its body's frame.
+_AXES = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
+#: Axes of frame S in the bumper's frame (SPEC §1: x_S = -y_R, y_S = -x_R, z_S = -z_R), as the
+#: columns of the site's rotation; MJCF ``xyaxes="0 -1 0 -1 0 0"``.
+SENSOR_AXES = ((0.0, -1.0, 0.0), (-1.0, 0.0, 0.0), (0.0, 0.0, -1.0))
+#: How far the file's bumper centre may sit from the plant's (l, 0) ahead of the axle [m], and
+#: how far the site's axes from S [-].
+BUMPER_POSITION_TOL, SENSOR_AXES_TOL = 1e-3, 1e-6
 #: MuJoCo's force/torque sensors give the wrench the parent (the base, through the mount)
 #: applies to the shell; the sensor of SPEC §1 reports the wrench the obstacle applies to it,
 #: which in equilibrium is its negative.
 _READING_SIGN = -1.0
 
 
-def qolo_mjcf(n_pedestrians: int, timestep: float, plant: PlantParams = PlantParams()) -> str:
-    """The MJCF of Qolo and ``n_pedestrians`` pedestrians. The masses, the yaw inertia and the
-    mount's damping are placeholders from ``plant``'s defaults; :func:`with_plant` writes each
-    scenario's values into the model at run time."""
+class RobotModelError(ValueError):
+    """A robot MJCF that breaks the contract; the message names the file and what is wrong."""
+
+
+def qolo_robot_mjcf(plant: PlantParams = PlantParams()) -> str:
+    """Qolo's MJCF, the robot alone: the contract's example. Masses and the mount's damping are
+    placeholders from ``plant``'s defaults (the run writes its own values every step)."""
     geo, sensor = plant.geometry, plant.sensor
     shell = float(sensor.shell_mass)
     mass = float(plant.robot.mass + plant.robot.rider_mass) - shell
@@ -101,18 +131,8 @@ def qolo_mjcf(n_pedestrians: int, timestep: float, plant: PlantParams = PlantPar
     shell_inertia = repr(shell * float(geo.radius) ** 2)
     k, k_yaw = MOUNT_STIFFNESS, MOUNT_STIFFNESS * float(geo.radius) ** 2
     lag = float(sensor.lag)
-    peds = "\n".join(f"""
-    <body name="pedestrian_{i}">
-      <joint name="pedestrian_{i}_x" type="slide" axis="1 0 0"/>
-      <joint name="pedestrian_{i}_y" type="slide" axis="0 1 0"/>
-      <inertial pos="0 0 0" mass="80" diaginertia="1 1 1"/>
-      <geom type="capsule" fromto="0 0 0.1 0 0 0.9" size="0.09" contype="0" conaffinity="0"/>
-    </body>""" for i in range(n_pedestrians))
     return f"""
 <mujoco model="qolo">
-  <option timestep="{timestep!r}" gravity="0 0 0" integrator="Euler">
-    <flag contact="disable" warmstart="disable"/>
-  </option>
   <worldbody>
     <body name="{BASE_BODY}">
       <joint name="base_x" type="slide" axis="1 0 0"/>
@@ -131,133 +151,372 @@ def qolo_mjcf(n_pedestrians: int, timestep: float, plant: PlantParams = PlantPar
               mass="0"/>
         <site name="{SENSOR_SITE}" xyaxes="0 -1 0 -1 0 0"/>
       </body>
-    </body>{peds}
+    </body>
   </worldbody>
-  <sensor>
-    <force name="{FORCE_SENSOR}" site="{SENSOR_SITE}"/>
-    <torque name="{TORQUE_SENSOR}" site="{SENSOR_SITE}"/>
-  </sensor>
 </mujoco>"""
 
 
-def mjx_model(n_pedestrians: int, timestep: float) -> mjx.Model:
-    """The MJX model for ``n_pedestrians`` at ``timestep`` [s], built once per pair and float
-    precision (called while tracing, it must hold concrete arrays, not the trace's values)."""
-    return _mjx_model(n_pedestrians, float(timestep), bool(jax.config.jax_enable_x64))
+@dataclasses.dataclass(frozen=True)
+class Robot:
+    """A robot's MJCF text and where it came from (a file's path, for the errors)."""
+
+    xml: str
+    source: str
+
+
+#: Qolo, generated (:func:`qolo_robot_mjcf`).
+QOLO = Robot(xml=qolo_robot_mjcf(), source="Qolo (generated)")
+
+
+class Layout(NamedTuple):
+    """Where the contract's parts are in a compiled model (static Python values).
+
+    base_qpos, base_dof: (3,) addresses of base_x, base_y, base_yaw;  mount_qpos, mount_dof:
+    (3,) of bumper_x, bumper_y, bumper_yaw, or None (a bumper fixed to its parent);
+    mount_stiffness: (3,) the file's stiffness of those joints [N/m, N/m, N·m/rad];  base_body,
+    bumper_body: body ids;  force_adr, torque_adr: sensordata addresses of ft_force, ft_torque;
+    robot_nq, robot_nv, robot_nbody: the robot's sizes (the pedestrians follow: 2 qpos, 2 dof
+    and 1 body each);  other_mass: what the robot's bodies other than the base and the bumper
+    weigh [kg];  bumper_mass, bumper_inertia: the file's shell mass [kg] and principal
+    inertia (3,) [kg·m²];  bumper_position: (3,) the bumper body's origin in the base frame at
+    qpos0 [m].
+    """
+
+    base_qpos: tuple
+    base_dof: tuple
+    mount_qpos: tuple | None
+    mount_dof: tuple | None
+    mount_stiffness: tuple
+    base_body: int
+    bumper_body: int
+    force_adr: int
+    torque_adr: int
+    robot_nq: int
+    robot_nv: int
+    robot_nbody: int
+    other_mass: float
+    bumper_mass: float
+    bumper_inertia: tuple
+    bumper_position: tuple
+
+
+def _fail(robot: Robot, message: str):
+    raise RobotModelError(f"{robot.source}: {message} (README, 'A robot of your own')")
+
+
+def _joints(robot: Robot, model, names, body: int, required: bool):
+    """The ids of joints ``names`` on ``body`` with the contract's types and axes, or None when
+    none of them exists and they are optional."""
+    ids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, n) for n in names]
+    if all(i < 0 for i in ids) and not required:
+        return None
+    kinds = (mujoco.mjtJoint.mjJNT_SLIDE, mujoco.mjtJoint.mjJNT_SLIDE, mujoco.mjtJoint.mjJNT_HINGE)
+    for name, i, kind, axis in zip(names, ids, kinds, _AXES, strict=True):
+        if i < 0:
+            _fail(robot, f"joint {name!r} is missing (needs all of {', '.join(names)})")
+        if model.jnt_bodyid[i] != body:
+            _fail(robot, f"joint {name!r} must belong to body "
+                         f"{mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, body)!r}")
+        if model.jnt_type[i] != kind or not np.allclose(model.jnt_axis[i], axis):
+            _fail(robot, f"joint {name!r} must be a {'slide' if kind == kinds[0] else 'hinge'} "
+                         f"with axis {' '.join(f'{a:g}' for a in axis)}, got type "
+                         f"{mujoco.mjtJoint(model.jnt_type[i]).name} axis {model.jnt_axis[i]}")
+    if ids != sorted(ids):
+        _fail(robot, f"joints {', '.join(names)} must come in that order (the hinge after the "
+                     "slides, so that the slides move along the parent's axes)")
+    return ids
+
+
+def _robot_spec(robot: Robot):
+    try:
+        return mujoco.MjSpec.from_string(robot.xml)
+    except Exception as e:  # noqa: BLE001 - MuJoCo raises ValueError or its own errors
+        _fail(robot, f"not a valid MJCF: {e}")
+
+
+def robot_layout(robot: Robot) -> Layout:
+    """Check ``robot`` against the contract and locate its parts (cached per robot)."""
+    return _robot_layout(robot)
 
 
 @functools.lru_cache(maxsize=16)
-def _mjx_model(n_pedestrians: int, timestep: float, x64: bool) -> mjx.Model:
+def _robot_layout(robot: Robot) -> Layout:
+    spec = _robot_spec(robot)
+    for body in spec.bodies:
+        if body.name.startswith("pedestrian_"):
+            _fail(robot, f"body name {body.name!r} is jaxslide's (the pedestrians)")
+    model = _compile(robot, spec, 1e-3)
+    body_id = {n: mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, n)
+               for n in (BASE_BODY, BUMPER_BODY)}
+    for name, i in body_id.items():
+        if i < 0:
+            _fail(robot, f"body {name!r} is missing")
+    base, bumper = body_id[BASE_BODY], body_id[BUMPER_BODY]
+    if model.body_parentid[base] != 0:
+        _fail(robot, f"body {BASE_BODY!r} must be a child of the worldbody")
+    parent = bumper
+    while parent not in (0, base):
+        parent = model.body_parentid[parent]
+    if parent != base:
+        _fail(robot, f"body {BUMPER_BODY!r} must be inside body {BASE_BODY!r}")
+    base_j = _joints(robot, model, BASE_JOINTS, base, required=True)
+    if model.body_jntnum[base] != 3:
+        _fail(robot, f"body {BASE_BODY!r} must have exactly the joints {', '.join(BASE_JOINTS)}")
+    mount_j = _joints(robot, model, BUMPER_JOINTS, bumper, required=False)
+    if mount_j is not None and np.any(model.jnt_stiffness[mount_j] <= 0):
+        _fail(robot, f"the mount's joints {', '.join(BUMPER_JOINTS)} need a stiffness > 0 (the "
+                     f"sensor path), got {model.jnt_stiffness[mount_j]}")
+    site = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, SENSOR_SITE)
+    if site < 0:
+        _fail(robot, f"site {SENSOR_SITE!r} is missing")
+    if model.site_bodyid[site] != bumper:
+        _fail(robot, f"site {SENSOR_SITE!r} must belong to body {BUMPER_BODY!r}")
+    if not np.allclose(model.body_iquat[base], [1, 0, 0, 0], atol=SENSOR_AXES_TOL):
+        _fail(robot, f"body {BASE_BODY!r}: its inertial frame must be aligned with the body "
+                     "(an <inertial> with diaginertia): its third moment is the yaw inertia")
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    axes = data.site_xmat[site].reshape(3, 3)
+    bumper_rot = data.xmat[bumper].reshape(3, 3)
+    if not np.allclose(bumper_rot.T @ axes, np.array(SENSOR_AXES).T, atol=SENSOR_AXES_TOL):
+        _fail(robot, f"site {SENSOR_SITE!r} must have the axes of frame S "
+                     "(xyaxes=\"0 -1 0 -1 0 0\" in the bumper's frame: x_S = -y, y_S = -x)")
+    other = [b for b in range(1, model.nbody) if b not in (base, bumper)]
+    sensor_adr = {n: model.sensor_adr[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SENSOR, n)]
+                  for n in (FORCE_SENSOR, TORQUE_SENSOR)}
+    return Layout(
+        base_qpos=tuple(int(model.jnt_qposadr[j]) for j in base_j),
+        base_dof=tuple(int(model.jnt_dofadr[j]) for j in base_j),
+        mount_qpos=None if mount_j is None else tuple(int(model.jnt_qposadr[j]) for j in mount_j),
+        mount_dof=None if mount_j is None else tuple(int(model.jnt_dofadr[j]) for j in mount_j),
+        mount_stiffness=(0.0, 0.0, 0.0) if mount_j is None
+        else tuple(float(x) for x in model.jnt_stiffness[mount_j]),
+        base_body=int(base), bumper_body=int(bumper),
+        force_adr=int(sensor_adr[FORCE_SENSOR]), torque_adr=int(sensor_adr[TORQUE_SENSOR]),
+        robot_nq=int(model.nq), robot_nv=int(model.nv), robot_nbody=int(model.nbody),
+        other_mass=float(sum(model.body_mass[b] for b in other)),
+        bumper_mass=float(model.body_mass[bumper]),
+        bumper_inertia=tuple(float(x) for x in model.body_inertia[bumper]),
+        bumper_position=tuple(float(x) for x in data.xpos[bumper] - data.xpos[base]))
+
+
+def check_plant(robot: Robot, plant: PlantParams) -> None:
+    """Raise :class:`RobotModelError` when ``plant`` does not suit ``robot``'s model: the
+    contact model puts the bumper at (l, 0) ahead of the axle, so the file's bumper body must
+    sit there; and ``robot.mass`` (the robot's total without rider) must exceed what the
+    bodies other than the base and the bumper weigh (the base gets the rest). Under a trace
+    (the values are the tracer's, not numbers) there is nothing to check: the caller checked
+    the concrete plant before."""
+    lay = robot_layout(robot)
+    try:
+        offset = float(plant.geometry.offset)
+        mass, shell = float(plant.robot.mass), float(plant.sensor.shell_mass)
+    except jax.errors.ConcretizationTypeError:
+        return
+    x, y, _ = lay.bumper_position
+    if abs(x - offset) > BUMPER_POSITION_TOL or abs(y) > BUMPER_POSITION_TOL:
+        _fail(robot, f"body {BUMPER_BODY!r} sits at x = {x:.4f}, y = {y:.4f} m in the base "
+                     f"frame; the plant's geometry.offset is {offset} m ahead of the axle, "
+                     f"y = 0 (allowed: within {BUMPER_POSITION_TOL} m)")
+    left = mass - lay.other_mass - shell
+    if left <= 0:
+        _fail(robot, f"plant robot.mass = {mass} kg leaves {left:.3f} kg for body "
+                     f"{BASE_BODY!r} after the other bodies ({lay.other_mass:.3f} kg) and the "
+                     f"shell ({shell} kg); it must be positive")
+
+
+def _compile(robot: Robot, spec, timestep: float, n_pedestrians: int = 0):
+    """The model of ``spec`` with the simulation's options, the sensors (when the file has
+    none) and ``n_pedestrians`` pedestrians appended."""
+    opt = spec.option
+    opt.timestep = timestep
+    opt.gravity = [0.0, 0.0, 0.0]  # planar motion; the shell's weight is the sensor's offset
+    opt.integrator = mujoco.mjtIntegrator.mjINT_EULER
+    opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONTACT | mujoco.mjtDisableBit.mjDSBL_WARMSTART
+    if SENSOR_SITE not in {s.name for s in spec.sites}:
+        _fail(robot, f"site {SENSOR_SITE!r} is missing")
+    names = {s.name for s in spec.sensors}
+    for name, kind in ((FORCE_SENSOR, mujoco.mjtSensor.mjSENS_FORCE),
+                       (TORQUE_SENSOR, mujoco.mjtSensor.mjSENS_TORQUE)):
+        if name not in names:
+            spec.add_sensor(name=name, type=kind, objtype=mujoco.mjtObj.mjOBJ_SITE,
+                            objname=SENSOR_SITE)
+    for i in range(n_pedestrians):
+        body = spec.worldbody.add_body(name=f"pedestrian_{i}", mass=80.0,
+                                       inertia=[1.0, 1.0, 1.0], explicitinertial=True)
+        for axis, tag in zip(_AXES[:2], "xy"):
+            body.add_joint(name=f"pedestrian_{i}_{tag}", type=mujoco.mjtJoint.mjJNT_SLIDE,
+                           axis=list(axis))
+        body.add_geom(type=mujoco.mjtGeom.mjGEOM_CAPSULE, fromto=[0, 0, 0.1, 0, 0, 0.9],
+                      size=[0.09, 0, 0], contype=0, conaffinity=0)
+    try:
+        model = spec.compile()
+    except Exception as e:  # noqa: BLE001 - MuJoCo's compiler errors
+        _fail(robot, f"MuJoCo cannot compile it: {e}")
+    for name, kind in ((FORCE_SENSOR, mujoco.mjtSensor.mjSENS_FORCE),
+                       (TORQUE_SENSOR, mujoco.mjtSensor.mjSENS_TORQUE)):
+        i = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SENSOR, name)
+        if (model.sensor_type[i] != kind or model.sensor_objtype[i] != mujoco.mjtObj.mjOBJ_SITE
+                or model.sensor_objid[i] != mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE,
+                                                              SENSOR_SITE)):
+            _fail(robot, f"sensor {name!r} must be a {kind.name[7:].lower()} sensor on site "
+                         f"{SENSOR_SITE!r}")
+    return model
+
+
+def compile_model(n_pedestrians: int, timestep: float, robot: Robot = QOLO):
+    """The C model (``mujoco.MjModel``) of ``robot`` and ``n_pedestrians`` pedestrians (each
+    ``pedestrian_<i>`` on slides ``pedestrian_<i>_x``, ``_y``, a leg capsule; masses written per
+    scenario at run time) at ``timestep`` [s]. A fresh model each call (the C engine's model
+    is mutable)."""
+    robot_layout(robot)  # the contract's errors first
+    return _compile(robot, _robot_spec(robot), timestep, n_pedestrians)
+
+
+def qolo_mjcf(n_pedestrians: int, timestep: float, robot: Robot = QOLO) -> str:
+    """The whole MJCF (robot, pedestrians, sensors, options) as MuJoCo writes it."""
+    spec = _robot_spec(robot)
+    _compile(robot, spec, timestep, n_pedestrians)
+    return spec.to_xml()
+
+
+def mjx_model(n_pedestrians: int, timestep: float, robot: Robot = QOLO) -> mjx.Model:
+    """The MJX model of :func:`compile_model`, built once per robot, size, timestep and float
+    precision (called while tracing, it must hold concrete arrays, not the trace's values)."""
+    return _mjx_model(robot, n_pedestrians, float(timestep), bool(jax.config.jax_enable_x64))
+
+
+@functools.lru_cache(maxsize=16)
+def _mjx_model(robot: Robot, n_pedestrians: int, timestep: float, x64: bool) -> mjx.Model:
     with jax.ensure_compile_time_eval():
-        return mjx.put_model(mujoco.MjModel.from_xml_string(qolo_mjcf(n_pedestrians, timestep)))
+        return mjx.put_model(compile_model(n_pedestrians, timestep, robot))
 
 
-def plant_values(plant: PlantParams, ped_mass):
-    """The model fields that follow the plant and the scenario: ``body_mass`` and the yaw
-    inertia of the base and the shell, the pedestrians' masses (P,), and the mount's damping of
-    its three degrees of freedom. A dict of field name → (index, value) pairs, shared by MJX
+def plant_values(plant: PlantParams, ped_mass, lay: Layout):
+    """The model fields that follow the plant and the scenario (traced): the base's mass (the
+    robot's and rider's less the other bodies' and the shell's) and yaw inertia, the shell's
+    mass and inertia (the file's, scaled to its mass), each pedestrian's mass (P,), and the
+    mount's damping (τ times the file's stiffness, τ the sensor's lag). Shared by MJX
     (:func:`with_plant`) and the C engine (:func:`set_plant_c`)."""
-    robot, sensor, geo = plant.robot, plant.sensor, plant.geometry
-    base_mass = robot.mass + robot.rider_mass - sensor.shell_mass
+    robot, sensor = plant.robot, plant.sensor
+    base_mass = robot.mass + robot.rider_mass - lay.other_mass - sensor.shell_mass
+    scale = sensor.shell_mass / lay.bumper_mass if lay.bumper_mass > 0 else 0.0
     return {
-        "body_mass": jnp.concatenate([jnp.stack([base_mass, sensor.shell_mass]), ped_mass]),
+        "base_mass": base_mass, "shell_mass": sensor.shell_mass, "ped_mass": ped_mass,
         "base_yaw_inertia": robot.yaw_inertia,
-        "shell_inertia": sensor.shell_mass * geo.radius**2,
-        "mount_damping": mount_damping(plant),
+        "shell_inertia": scale * jnp.asarray(lay.bumper_inertia),
+        "mount_damping": mount_damping(plant, lay),
     }
 
 
-def with_plant(model: mjx.Model, plant: PlantParams, scenario) -> mjx.Model:
+def mount_damping(plant: PlantParams, lay: Layout | None = None):
+    """(3,) the padding's damping on the mount's x, y, yaw: τ times the mount's stiffness, τ
+    the sensor's lag [N·s/m, N·s/m, N·m·s/rad]."""
+    lay = robot_layout(QOLO) if lay is None else lay
+    return plant.sensor.lag * jnp.asarray(lay.mount_stiffness)
+
+
+def with_plant(model: mjx.Model, plant: PlantParams, scenario, lay: Layout) -> mjx.Model:
     """The model with this plant's and scenario's values (:func:`plant_values`)."""
-    v = plant_values(plant, scenario.ped_mass)
+    v = plant_values(plant, scenario.ped_mass, lay)
     dtype = model.body_mass.dtype
-    body_mass = model.body_mass.at[_BASE:].set(v["body_mass"].astype(dtype))
-    inertia = (model.body_inertia.at[_BASE, 2].set(v["base_yaw_inertia"])
-               .at[_BUMPER].set(jnp.broadcast_to(v["shell_inertia"], (3,))))
-    damping = model.dof_damping.at[3:_PED_DOF].set(v["mount_damping"].astype(dtype))
-    return model.replace(body_mass=body_mass, body_inertia=inertia, dof_damping=damping)
+    peds = slice(lay.robot_nbody, None)
+    body_mass = (model.body_mass.at[lay.base_body].set(v["base_mass"])
+                 .at[lay.bumper_body].set(v["shell_mass"]).at[peds].set(v["ped_mass"]))
+    inertia = (model.body_inertia.at[lay.base_body, 2].set(v["base_yaw_inertia"])
+               .at[lay.bumper_body].set(v["shell_inertia"].astype(dtype)))
+    model = model.replace(body_mass=body_mass.astype(dtype), body_inertia=inertia)
+    if lay.mount_dof is not None:
+        damping = model.dof_damping.at[jnp.asarray(lay.mount_dof)].set(
+            v["mount_damping"].astype(dtype))
+        model = model.replace(dof_damping=damping)
+    return model
 
 
-def set_plant_c(model: mujoco.MjModel, data: mujoco.MjData, plant: PlantParams,
-                ped_mass) -> None:
+def set_plant_c(model: mujoco.MjModel, data: mujoco.MjData, plant: PlantParams, ped_mass,
+                robot: Robot = QOLO) -> None:
     """Write :func:`plant_values` into a C model in place, then ``mj_setConst`` (the C engine
     keeps the mass matrix of bodies with slide joints only as constants computed at load)."""
-    values = plant_values(plant, jnp.asarray(ped_mass))
-    v = {k: np.asarray(x, np.float64) for k, x in values.items()}
-    model.body_mass[_BASE:] = v["body_mass"]
-    model.body_inertia[_BASE, 2] = v["base_yaw_inertia"]
-    model.body_inertia[_BUMPER] = v["shell_inertia"]
-    model.dof_damping[3:_PED_DOF] = v["mount_damping"]
+    lay = robot_layout(robot)
+    v = {k: np.asarray(x, np.float64)
+         for k, x in plant_values(plant, jnp.asarray(ped_mass), lay).items()}
+    model.body_mass[lay.base_body] = v["base_mass"]
+    model.body_mass[lay.bumper_body] = v["shell_mass"]
+    model.body_mass[lay.robot_nbody:] = v["ped_mass"]
+    model.body_inertia[lay.base_body, 2] = v["base_yaw_inertia"]
+    model.body_inertia[lay.bumper_body] = v["shell_inertia"]
+    if lay.mount_dof is not None:
+        model.dof_damping[list(lay.mount_dof)] = v["mount_damping"]
     mujoco.mj_setConst(model, data)
 
 
 @pytree_dataclass
 class MjxState:
-    """data: MJX Data (qpos: base x, y, θ; the mount's x, y, yaw; each pedestrian's x, y);
-    sensor: (6,) the sensor path's wrench at the last sub-step's forward pass
-    (:func:`sensor_wrench`) [N, N·m];  servo_integral: (2,) the wheel servos' integrals [m, rad].
-    """
+    """data: MJX Data (qpos: the robot's, then each pedestrian's x, y);  sensor: (6,) the sensor
+    path's wrench at the last sub-step's forward pass (:func:`sensor_wrench`) [N, N·m];
+    servo_integral: (2,) the wheel servos' integrals [m, rad]."""
 
     data: mjx.Data
     sensor: jnp.ndarray
     servo_integral: jnp.ndarray
 
 
-def mount_damping(plant: PlantParams):
-    """(3,) the padding's damping on the mount's x, y, yaw [N·s/m, N·s/m, N·m·s/rad]: τ times
-    the mount's stiffness, τ the sensor's lag."""
-    k = jnp.stack([MOUNT_STIFFNESS, MOUNT_STIFFNESS, MOUNT_STIFFNESS * plant.geometry.radius**2])
-    return plant.sensor.lag * k
-
-
-def sensor_wrench(plant: PlantParams, qpos, qvel, sensordata):
+def sensor_wrench(plant: PlantParams, qpos, qvel, sensordata, robot: Robot = QOLO):
     """(6,) the wrench (F_x, F_y, F_z, M_x, M_y, M_z) the sensor path carries, as the wrench on
-    the bumper in S [N, N·m], from MuJoCo's force and torque sensors ``sensordata`` (6,).
+    the bumper in S [N, N·m], from MuJoCo's force and torque sensors in ``sensordata``.
 
     MuJoCo's sensors give the whole wrench the base passes to the shell through its joints (the
     joints' springs, the sensor path; their damping, the padding in parallel; the rigid
-    directions' constraint): the padding's damping force -c q̇ of the mount's joints (along the
-    base's axes, the yaw about z) is taken out, turned into S by the mount's yaw. The damping is
-    a joint property so that MuJoCo integrates it implicitly (c dt / m_shell = 2.8 at the
-    defaults: explicitly it would diverge).
+    directions' constraint): the padding's damping force -c q̇ of the mount's joints (the slides
+    along the bumper's parent axes, the yaw about z) is taken out, turned into S by the mount's
+    yaw. The damping is a joint property so that MuJoCo integrates it implicitly (c dt / m_shell
+    = 2.8 at the defaults: explicitly it would diverge).
     """
-    damper = -mount_damping(plant) * qvel[3:_PED_DOF]
-    yaw = qpos[5]
+    lay = robot_layout(robot)
+    measured = jnp.concatenate([sensordata[lay.force_adr:lay.force_adr + 3],
+                                sensordata[lay.torque_adr:lay.torque_adr + 3]])
+    if lay.mount_dof is None:
+        return _READING_SIGN * measured
+    damper = -mount_damping(plant, lay) * qvel[jnp.asarray(lay.mount_dof)]
+    yaw = qpos[lay.mount_qpos[2]]
     # The slides' force in the shell's frame, then in S (x_S = -y, y_S = -x, z_S = -z).
     fx = jnp.cos(yaw) * damper[0] + jnp.sin(yaw) * damper[1]
     fy = -jnp.sin(yaw) * damper[0] + jnp.cos(yaw) * damper[1]
     zero = jnp.zeros_like(fx)
-    through = sensordata[:6] - jnp.stack([-fy, -fx, zero, zero, zero, -damper[2]])
-    return _READING_SIGN * through
+    return _READING_SIGN * (measured - jnp.stack([-fy, -fx, zero, zero, zero, -damper[2]]))
 
 
-def planar_view(qpos, qvel, time, wrench, servo_integral) -> planar.PlantState:
+def planar_view(qpos, qvel, time, wrench, servo_integral, robot: Robot = QOLO
+                ) -> planar.PlantState:
     """The planar model's view of a MuJoCo state: the body velocity (v, ω) is the base velocity's
     component along the heading (the lateral component is the tyres' business); ``sensor`` is
     the (F_x, F_y, M_z) of the sensor path's ``wrench`` (6,) (:func:`sensor_wrench`)."""
-    theta = qpos[2]
-    v = jnp.cos(theta) * qvel[0] + jnp.sin(theta) * qvel[1]
-    return planar.PlantState(pose=qpos[:3], velocity=jnp.stack([v, qvel[2]]),
-                             ped_position=qpos[_PED_DOF:].reshape(-1, 2),
-                             ped_velocity=qvel[_PED_DOF:].reshape(-1, 2),
+    lay = robot_layout(robot)
+    pose = qpos[jnp.asarray(lay.base_qpos)]
+    base_velocity = qvel[jnp.asarray(lay.base_dof)]
+    theta = pose[2]
+    v = jnp.cos(theta) * base_velocity[0] + jnp.sin(theta) * base_velocity[1]
+    return planar.PlantState(pose=pose, velocity=jnp.stack([v, base_velocity[2]]),
+                             ped_position=qpos[lay.robot_nq:].reshape(-1, 2),
+                             ped_velocity=qvel[lay.robot_nv:].reshape(-1, 2),
                              sensor=wrench[jnp.array([0, 1, 5])],
                              servo_integral=servo_integral, time=time)
 
 
-def planar_state(state: MjxState) -> planar.PlantState:
+def planar_state(state: MjxState, robot: Robot = QOLO) -> planar.PlantState:
     """:func:`planar_view` of an MJX state."""
     d = state.data
-    return planar_view(d.qpos, d.qvel, d.time, state.sensor, state.servo_integral)
+    return planar_view(d.qpos, d.qvel, d.time, state.sensor, state.servo_integral, robot)
 
 
 class Applied(NamedTuple):
     """The forces of one sub-step for the engine, and the servo integrals' rate.
 
-    qfrc: (nv,) generalised forces: the base's drive, turn, lateral tyre force and the contact
-    parts that bypass the sensor; zero on the mount; each pedestrian's contact and stance [N,
-    N·m];  xfrc: (nbody, 6) Cartesian (force, torque about the body's centre of mass) in W: the
-    contact part that goes through the shell, on the bumper body;  servo_rate: (2,) d/dt of the
-    servo integrals."""
+    qfrc: (nv,) generalised forces: on the base's joints the drive, turn, lateral tyre force
+    and the contact parts that bypass the sensor; on each pedestrian's the contact and stance;
+    zero elsewhere [N, N·m];  xfrc: (nbody, 6) Cartesian (force, torque about the body's centre
+    of mass) in W: the contact part that goes through the shell, on the bumper body;
+    servo_rate: (2,) d/dt of the servo integrals."""
 
     qfrc: jnp.ndarray
     xfrc: jnp.ndarray
@@ -287,30 +546,30 @@ def shell_wrench(plant: PlantParams, contact: planar.ContactInfo, theta):
 
 
 def applied_forces(plant: PlantParams, scenario, view: planar.PlantState, base_velocity,
-                   command) -> Applied:
+                   command, robot: Robot = QOLO) -> Applied:
     """Every force of the model at the planar ``view`` of the state, under the wheel command
     (v, ω) (2,), split between the shell and the base as the module docstring says.
-    base_velocity: (2,) the base's velocity in W (``qvel[:2]``; the view keeps only its part
-    along the heading) [m/s]."""
+    base_velocity: (2,) the base's velocity in W (its x and y joints' velocities; the view keeps
+    only its part along the heading) [m/s]."""
+    lay = robot_layout(robot)
     forces = planar.plant_forces(plant, scenario, view, command)
     theta = view.pose[2]
     heading = jnp.stack([jnp.cos(theta), jnp.sin(theta)])
     side = jnp.stack([-heading[1], heading[0]])
     shell = shell_wrench(plant, forces.contact, theta)
     force, moment = shell[:2], shell[5]
-    geo = plant.geometry
     # The base: everything else, its moment about the axle (the base joints' origin).
-    centre = geo.offset * heading
+    centre = plant.geometry.offset * heading
     shell_about_axle = centre[0] * force[1] - centre[1] * force[0] + moment
-    base_force = forces.contact_force - force
-    base_torque = forces.contact_torque - shell_about_axle
     lateral = -LATERAL_DAMPING * jnp.dot(side, base_velocity) * side
-    robot = forces.drive * heading + base_force + lateral
+    robot_force = forces.drive * heading + forces.contact_force - force + lateral
+    torque = forces.turn + forces.contact_torque - shell_about_axle
     dtype = view.pose.dtype
-    qfrc = jnp.concatenate([robot, jnp.stack([forces.turn + base_torque]), jnp.zeros(3, dtype),
-                            forces.ped_force.reshape(-1)]).astype(dtype)
-    n_bodies = _FIRST_PEDESTRIAN + scenario.ped_position.shape[0]
-    xfrc = jnp.zeros((n_bodies, 6), dtype).at[_BUMPER].set(shell.astype(dtype))
+    n = scenario.ped_position.shape[0]
+    qfrc = (jnp.zeros(lay.robot_nv + 2 * n, dtype)
+            .at[jnp.asarray(lay.base_dof)].set(jnp.concatenate([robot_force, torque[None]]))
+            .at[lay.robot_nv:].set(forces.ped_force.reshape(-1).astype(dtype)))
+    xfrc = jnp.zeros((lay.robot_nbody + n, 6), dtype).at[lay.bumper_body].set(shell.astype(dtype))
     return Applied(qfrc=qfrc, xfrc=xfrc, servo_rate=forces.servo_error + forces.windup)
 
 
@@ -324,31 +583,37 @@ def sensor_reading(plant: PlantParams, scenario, wrench, normal_force, noise):
             + s.offset_scale * scenario.sensor_offset + planar.noise_scale(s) * noise)
 
 
-def init(plant: PlantParams, scenario) -> MjxState:
-    """The planar backend's initial state (robot already driving, mount at rest), as MJX data."""
+def init(plant: PlantParams, scenario, robot: Robot = QOLO) -> MjxState:
+    """The planar backend's initial state (robot already driving, the robot's other joints at
+    their qpos0 and at rest), as MJX data."""
+    lay = robot_layout(robot)
     start = planar.init_plant_state(scenario)
     n = scenario.ped_position.shape[0]
     dtype = start.pose.dtype
-    model = mjx_model(n, 1e-3)  # the timestep is the step's; init only needs the sizes
+    model = mjx_model(n, 1e-3, robot)  # the timestep is the step's; init only needs the sizes
     data = mjx.make_data(model)
     heading = jnp.stack([jnp.cos(start.pose[2]), jnp.sin(start.pose[2])])
-    mount = jnp.zeros(3, dtype)
-    qpos = jnp.concatenate([start.pose, mount, start.ped_position.reshape(-1)]).astype(dtype)
-    qvel = jnp.concatenate([start.velocity[0] * heading, start.velocity[1:], mount,
-                            start.ped_velocity.reshape(-1)]).astype(dtype)
+    base = jnp.asarray(lay.base_qpos)
+    qpos = (jnp.asarray(model.qpos0, dtype).at[base].set(start.pose.astype(dtype))
+            .at[lay.robot_nq:].set(start.ped_position.reshape(-1).astype(dtype)))
+    base_velocity = jnp.concatenate([start.velocity[0] * heading, start.velocity[1:]])
+    qvel = (jnp.zeros(lay.robot_nv + 2 * n, dtype)
+            .at[jnp.asarray(lay.base_dof)].set(base_velocity.astype(dtype))
+            .at[lay.robot_nv:].set(start.ped_velocity.reshape(-1).astype(dtype)))
     data = data.replace(qpos=qpos, qvel=qvel, time=jnp.zeros((), dtype))
     data = jax.tree_util.tree_map(
         lambda x: x.astype(dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x, data)
     return MjxState(data=data, sensor=jnp.zeros(6, dtype), servo_integral=start.servo_integral)
 
 
-def observe(plant: PlantParams, scenario, state: MjxState, noise) -> Observation:
+def observe(plant: PlantParams, scenario, state: MjxState, noise, robot: Robot = QOLO
+            ) -> Observation:
     """What the loop sees at the start of a control period: the planar model's observation of
-    the MJX state (:func:`jaxslide.model.planar.observe`), with the F/T reading from MuJoCo's
-    sensor (:func:`sensor_reading` of the sensor path's wrench at the last sub-step's forward
-    pass: the reading of the state that sub-step started from, as ``mj_step`` leaves
+    the MJX state (:func:`jaxslide.model.planar.observation`), with the F/T reading from
+    MuJoCo's sensors (:func:`sensor_reading` of the sensor path's wrench at the last sub-step's
+    forward pass: the reading of the state that sub-step started from, as ``mj_step`` leaves
     ``sensordata``)."""
-    view = planar_state(state)
+    view = planar_state(state, robot)
     contact = planar.contact_forces(plant, scenario, view)
     fn = jnp.sum(contact.normal_force * contact.on_arc)
     offset = plant.sensor.offset_scale * scenario.sensor_offset
@@ -356,19 +621,51 @@ def observe(plant: PlantParams, scenario, state: MjxState, noise) -> Observation
     return planar.observation(plant, view, contact, wrench, offset, noise)
 
 
-def step(plant: PlantParams, scenario, state: MjxState, command, dt) -> MjxState:
+def step(plant: PlantParams, scenario, state: MjxState, command, dt, robot: Robot = QOLO
+         ) -> MjxState:
     """One physics sub-step of ``dt`` [s] (static) under the wheel command (v, ω) (2,): the
     forces (:func:`applied_forces`), MJX's forward pass with the F/T sensors
     (``mjx.sensor_acc``), then its Euler integration (what ``mjx.step`` does, with the
     sensors)."""
     d = state.data
-    applied = applied_forces(plant, scenario, planar_state(state), d.qvel[:2], command)
-    model = with_plant(mjx_model(scenario.ped_position.shape[0], dt), plant, scenario)
+    lay = robot_layout(robot)
+    applied = applied_forces(plant, scenario, planar_state(state, robot),
+                             d.qvel[jnp.asarray(lay.base_dof[:2])], command, robot)
+    model = with_plant(mjx_model(scenario.ped_position.shape[0], dt, robot), plant, scenario,
+                       lay)
     d = mjx.forward(model, d.replace(qfrc_applied=applied.qfrc, xfrc_applied=applied.xfrc))
     d = mjx.sensor_acc(model, d)
-    wrench = sensor_wrench(plant, d.qpos, d.qvel, d.sensordata)
+    wrench = sensor_wrench(plant, d.qpos, d.qvel, d.sensordata, robot)
     return MjxState(data=mjx.euler(model, d), sensor=wrench.astype(d.qpos.dtype),
                     servo_integral=state.servo_integral + dt * applied.servo_rate)
 
 
-BACKEND = Backend(init=init, observe=observe, step=step, params_type=PlantParams)
+def make_backend(robot: Robot = QOLO) -> Backend:
+    """The backend of ``robot``'s model (its contract checked now)."""
+    robot_layout(robot)
+    return Backend(init=functools.partial(init, robot=robot),
+                   observe=functools.partial(observe, robot=robot),
+                   step=functools.partial(step, robot=robot), params_type=PlantParams,
+                   check=functools.partial(check_plant, robot))
+
+
+def read_robot(path: str | Path) -> Robot:
+    """A user's robot MJCF from ``path``; a clear error when it cannot be read."""
+    p = Path(path)
+    try:
+        return Robot(xml=p.read_text(), source=str(p))
+    except OSError as e:
+        raise RobotModelError(f"mjcf = {str(path)!r}: cannot read it ({e.strerror})") from None
+
+
+def backend_for(mjcf: str = "") -> Backend:
+    """The backend of the MJCF file ``mjcf`` ("": Qolo's generated model), cached per path."""
+    return _backend_for(str(mjcf))
+
+
+@functools.lru_cache(maxsize=16)
+def _backend_for(mjcf: str) -> Backend:
+    return make_backend(read_robot(mjcf) if mjcf else QOLO)
+
+
+BACKEND = make_backend(QOLO)

@@ -14,6 +14,8 @@ hold the MJX backend to it state by state and sensor by sensor.
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -26,22 +28,23 @@ from jaxslide.model.scenarios import Scenarios
 mujoco = mjx_backend.mujoco
 
 
-@jax.jit
+@functools.partial(jax.jit, static_argnames="robot")
 def _applied(plant: PlantParams, scenario: Scenarios, qpos, qvel, time, wrench, servo_integral,
-             command) -> mjx_backend.Applied:
-    view = mjx_backend.planar_view(qpos, qvel, time, wrench, servo_integral)
-    return mjx_backend.applied_forces(plant, scenario, view, qvel[:2], command)
+             command, robot) -> mjx_backend.Applied:
+    view = mjx_backend.planar_view(qpos, qvel, time, wrench, servo_integral, robot)
+    base = jnp.asarray(mjx_backend.robot_layout(robot).base_dof[:2])
+    return mjx_backend.applied_forces(plant, scenario, view, qvel[base], command, robot)
 
 
-_sensor_wrench = jax.jit(mjx_backend.sensor_wrench)
+_sensor_wrench = jax.jit(mjx_backend.sensor_wrench, static_argnames="robot")
 
 
-@jax.jit
+@functools.partial(jax.jit, static_argnames="robot")
 def _observe(plant: PlantParams, scenario: Scenarios, qpos, qvel, time, wrench, servo_integral,
-             noise) -> Observation:
+             noise, robot) -> Observation:
     state = mjx_backend.MjxState(data=_Data(qpos, qvel, time), sensor=wrench,
                                  servo_integral=servo_integral)
-    return mjx_backend.observe(plant, scenario, state, noise)
+    return mjx_backend.observe(plant, scenario, state, noise, robot)
 
 
 class _Data:
@@ -53,7 +56,8 @@ class _Data:
 
 class MujocoPlant:
     """One scenario (a :class:`Scenarios` without batch axis) on the C engine, from the MJX
-    backend's initial state (:func:`jaxslide.model.mjx_backend.init`).
+    backend's initial state (:func:`jaxslide.model.mjx_backend.init`), for ``robot``'s model
+    (default: Qolo's generated one).
 
     ``step(command)`` advances one physics sub-step of the model's timestep under the wheel
     command (v, ω) (2,) [m/s, rad/s]; ``observe(noise)`` is the backend's :class:`Observation`
@@ -61,13 +65,15 @@ class MujocoPlant:
     engine is float64; the JAX functions run in the precision JAX is configured for.
     """
 
-    def __init__(self, plant: PlantParams, scenario: Scenarios, timestep: float):
+    def __init__(self, plant: PlantParams, scenario: Scenarios, timestep: float,
+                 robot: mjx_backend.Robot = mjx_backend.QOLO):
         n = scenario.ped_position.shape[0]
-        self.model = mujoco.MjModel.from_xml_string(mjx_backend.qolo_mjcf(n, timestep))
+        mjx_backend.check_plant(robot, plant)
+        self.model = mjx_backend.compile_model(n, timestep, robot)
         self.data = mujoco.MjData(self.model)
-        mjx_backend.set_plant_c(self.model, self.data, plant, scenario.ped_mass)
-        self.plant, self.scenario = plant, scenario
-        start = mjx_backend.init(plant, scenario)
+        mjx_backend.set_plant_c(self.model, self.data, plant, scenario.ped_mass, robot)
+        self.plant, self.scenario, self.robot = plant, scenario, robot
+        start = mjx_backend.init(plant, scenario, robot)
         self.data.qpos[:] = np.asarray(start.data.qpos, np.float64)
         self.data.qvel[:] = np.asarray(start.data.qvel, np.float64)
         self.sensor = np.asarray(start.sensor, np.float64)
@@ -83,19 +89,19 @@ class MujocoPlant:
                 self.servo_integral)
 
     def step(self, command) -> None:
-        applied = _applied(*self._args(), jnp.asarray(command))
+        applied = _applied(*self._args(), jnp.asarray(command), robot=self.robot)
         m, d = self.model, self.data
         d.qfrc_applied[:] = np.asarray(applied.qfrc, np.float64)
         d.xfrc_applied[:] = np.asarray(applied.xfrc, np.float64)
         mujoco.mj_forward(m, d)
-        self.sensor = np.asarray(_sensor_wrench(self.plant, d.qpos, d.qvel, d.sensordata),
-                                 np.float64)
+        self.sensor = np.asarray(_sensor_wrench(self.plant, d.qpos, d.qvel, d.sensordata,
+                                                robot=self.robot), np.float64)
         mujoco.mj_Euler(m, d)
         self.servo_integral = self.servo_integral + self.timestep * np.asarray(
             applied.servo_rate, np.float64)
 
     def observe(self, noise) -> Observation:
-        return _observe(*self._args(), jnp.asarray(noise))
+        return _observe(*self._args(), jnp.asarray(noise), robot=self.robot)
 
     def state(self) -> np.ndarray:
         """(nq + nv + 6 + 2,) qpos, qvel, the sensor path's wrench and the servo integrals."""
