@@ -416,8 +416,11 @@ def mount_damping(plant: PlantParams, lay: Layout | None = None):
     return plant.sensor.lag * jnp.asarray(lay.mount_stiffness)
 
 
-def with_plant(model: mjx.Model, plant: PlantParams, scenario, lay: Layout) -> mjx.Model:
-    """The model with this plant's and scenario's values (:func:`plant_values`)."""
+def with_plant(model: mjx.Model, plant: PlantParams, scenario, lay: Layout | None = None
+               ) -> mjx.Model:
+    """The model with this plant's and scenario's values (:func:`plant_values`); ``lay``: the
+    model's robot's layout (default: Qolo's)."""
+    lay = robot_layout(QOLO) if lay is None else lay
     v = plant_values(plant, scenario.ped_mass, lay)
     dtype = model.body_mass.dtype
     peds = slice(lay.robot_nbody, None)
