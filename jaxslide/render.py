@@ -19,9 +19,12 @@ robot (length ∝ f_n, :data:`FORCE_ARROW_SCALE`, its scale in the legend); the 
 axle so far; the attractor; and a text box with t, v, ω, F_c (the summed normal contact
 force) against the force limit F_n, and γ.
 
-The renderer is this top view. A MuJoCo offscreen renderer of the MJCF model would be a
-second ``draw`` behind :func:`render` that takes the same :class:`Frames` (poses and
-pedestrian positions per frame) and writes through the same matplotlib writers.
+Two renderers draw the same :class:`Frames` through the same matplotlib writers (``renderer``
+of :func:`render`, the command's ``--renderer``): ``topview``, this module's
+:func:`draw_frame`, and ``mujoco``, MuJoCo's offscreen renderer of the MJX backend's MJCF
+(:mod:`jaxslide.render_mujoco`), which needs a GL backend (EGL on a machine without a
+display). ``auto`` (the default) takes ``mujoco`` where a GL context can be created and
+otherwise prints why and draws the top view (:func:`choose_renderer`, before the simulation).
 """
 
 from __future__ import annotations
@@ -38,6 +41,8 @@ from jaxslide.config.read import read_json_object
 from jaxslide.config.run import RUN_TABLES
 from jaxslide.control.smooth import MODES
 
+#: The ``--renderer`` choices: ``auto`` is ``mujoco`` where MuJoCo can render, else ``topview``.
+RENDERERS = ("auto", "mujoco", "topview")
 #: Output formats by file suffix, and the matplotlib writer of each.
 WRITERS = {".gif": "pillow", ".mp4": "ffmpeg"}
 #: Default frames per second of the animation.
@@ -294,6 +299,23 @@ def _legend(ax, scene: Scene):
               borderaxespad=0.0)
 
 
+def status_lines(frames: Frames, index: int, scene: Scene) -> list[str]:
+    """The text box of frame ``index`` (both renderers): t, v and ω, F_c (the summed normal
+    contact force) against F_n, and γ of the strongest contact (or that there is none)."""
+    force = frames.ped_force[index]
+    v, w = frames.velocity[index]
+    lines = [f"t = {frames.time[index]:5.2f} s",
+             f"v = {v:+.2f} m/s   ω = {w:+.2f} rad/s",
+             f"F_c = {force.sum():6.1f} N   (F_n = {scene.force_limit:.1f} N)"]
+    if frames.in_contact[index].any():
+        gamma = frames.contact_angle[index, int(np.argmax(force))]
+        lines.append(f"γ = {gamma:+.2f} rad ({math.degrees(gamma):+.0f}°)"
+                     + ("  on the hull" if abs(gamma) > math.pi / 2 else ""))
+    else:
+        lines.append("γ = –  (no contact)")
+    return lines
+
+
 def draw_frame(ax, frames: Frames, index: int, scene: Scene) -> None:
     """Draw frame ``index`` of ``frames`` on the (cleared) axes ``ax``: see the module
     docstring for what it shows. Each contact's arrow has gid :data:`ARROW_GID` and its
@@ -324,19 +346,8 @@ def draw_frame(ax, frames: Frames, index: int, scene: Scene) -> None:
         # The force the pedestrian applies to the robot: the arrow ends at the contact point.
         ax.arrow(*(point - arrow), *arrow, width=0.012, head_width=0.05, head_length=0.05,
                  length_includes_head=True, color="tab:red", zorder=6, gid=ARROW_GID)
-    force = frames.ped_force[index]
-    v, w = frames.velocity[index]
-    lines = [f"t = {frames.time[index]:5.2f} s",
-             f"v = {v:+.2f} m/s   ω = {w:+.2f} rad/s",
-             f"F_c = {force.sum():6.1f} N   (F_n = {scene.force_limit:.1f} N)"]
-    if frames.in_contact[index].any():
-        gamma = frames.contact_angle[index, int(np.argmax(force))]
-        lines.append(f"γ = {gamma:+.2f} rad ({math.degrees(gamma):+.0f}°)"
-                     + ("  on the hull" if abs(gamma) > math.pi / 2 else ""))
-    else:
-        lines.append("γ = –  (no contact)")
-    ax.text(1.02, 0.0, "\n".join(lines), transform=ax.transAxes, ha="left", va="bottom",
-            family="monospace", fontsize=8,
+    ax.text(1.02, 0.0, "\n".join(status_lines(frames, index, scene)), transform=ax.transAxes,
+            ha="left", va="bottom", family="monospace", fontsize=8,
             bbox={"boxstyle": "round", "facecolor": "white", "alpha": 0.85})
     x0, x1, y0, y1 = scene.limits
     ax.set_xlim(x0, x1)
@@ -372,20 +383,47 @@ def figure_size(scene: Scene) -> tuple[float, float]:
     return even(0.8 + VIEW_WIDTH + SIDE_WIDTH), even(height + 0.55 + 0.6)
 
 
+def choose_renderer(renderer: str) -> str:
+    """The renderer that draws for the ``--renderer`` choice ``renderer`` (one of
+    :data:`RENDERERS`): ``topview`` or ``mujoco``. ``auto`` is ``mujoco`` where
+    :func:`jaxslide.render_mujoco.gl_unavailable` finds a working GL context, else ``topview``
+    with one printed line saying why; ``mujoco`` without one raises ValueError with the
+    reason. Any other value raises ValueError naming the choices."""
+    if renderer not in RENDERERS:
+        raise ValueError(f"--renderer {renderer}: expected one of {', '.join(RENDERERS)}")
+    if renderer == "topview":
+        return renderer
+    from jaxslide.render_mujoco import gl_unavailable
+
+    reason = gl_unavailable()
+    if reason is None:
+        return "mujoco"
+    if renderer == "mujoco":
+        raise ValueError(f"--renderer mujoco: MuJoCo's offscreen renderer cannot run here: "
+                         f"{reason}. Set MUJOCO_GL to a working backend (egl needs a GPU "
+                         f"driver's or Mesa's libEGL, osmesa Mesa's libOSMesa), or use "
+                         f"--renderer topview")
+    print(f"--renderer auto: {reason}; drawing the top view")
+    return "topview"
+
+
 class Rendered(NamedTuple):
-    """What :func:`render` drew: the scene, the frames and the file written."""
+    """What :func:`render` drew: the scene, the frames, the file written and the renderer
+    that drew it (``topview`` or ``mujoco``)."""
 
     scene: Scene
     frames: Frames
     out: Path
+    renderer: str
 
 
 def render(run_dir: str | Path, scenario: int, out: str | Path, fps: int = DEFAULT_FPS,
-           horizon: float | None = None) -> Rendered:
+           horizon: float | None = None, renderer: str = "auto") -> Rendered:
     """Re-simulate scenario ``scenario`` of the run folder ``run_dir`` (``horizon`` [s]
-    replacing the run's; None: the run's) and write its top-view animation at ``fps``
-    frames per second to ``out`` (.gif, or .mp4 with ffmpeg). Every input is checked before
-    the simulation."""
+    replacing the run's; None: the run's) and write its animation at ``fps`` frames per
+    second to ``out`` (.gif, or .mp4 with ffmpeg), drawn by ``renderer`` (one of
+    :data:`RENDERERS`: :func:`choose_renderer`). Every input, and whether the renderer
+    asked for can run, is checked before the simulation."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -395,11 +433,13 @@ def render(run_dir: str | Path, scenario: int, out: str | Path, fps: int = DEFAU
     writer_name = check_out(out)
     source = load_run(run_dir)
     sim = check_request(source, scenario, fps, horizon)
+    drawer = choose_renderer(renderer)
     run = source.run
     scenarios, trajectory = simulate_scenario(run, scenario, sim)
     geometry = run.params.plant.geometry
     radius, offset = float(geometry.radius), float(geometry.offset)
-    frames = frame_data(trajectory, float(run.params.controller.time_step), fps, radius, offset)
+    time_step = float(run.params.controller.time_step)
+    frames = frame_data(trajectory, time_step, fps, radius, offset)
     scene = scene_of(frames, radius, offset, np.asarray(scenarios.ped_radius[0]),
                      np.asarray(scenarios.attractor[0]),
                      float(run.params.controller.sliding.force_limit),
@@ -407,16 +447,28 @@ def render(run_dir: str | Path, scenario: int, out: str | Path, fps: int = DEFAU
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     writer = animation.writers[writer_name](fps=fps)
-    fig, ax = plt.subplots(figsize=figure_size(scene))
-    left, bottom, top = 0.8, 0.55, 0.6  # room for the labels and the title [in]
-    width, height = fig.get_size_inches()
-    fig.subplots_adjust(left=left / width, right=(left + VIEW_WIDTH) / width,
-                        bottom=bottom / height, top=1.0 - top / height)
+    if drawer == "mujoco":
+        from jaxslide.render_mujoco import MujocoView
+
+        view = MujocoView(run.params.plant, frames, scene, time_step)
+        fig, draw, close = view.figure, view.draw, view.close
+    else:
+        fig, ax = plt.subplots(figsize=figure_size(scene))
+        left, bottom, top = 0.8, 0.55, 0.6  # room for the labels and the title [in]
+        width, height = fig.get_size_inches()
+        fig.subplots_adjust(left=left / width, right=(left + VIEW_WIDTH) / width,
+                            bottom=bottom / height, top=1.0 - top / height)
+
+        def draw(i):
+            draw_frame(ax, frames, i, scene)
+
+        def close():
+            plt.close(fig)
     try:
         with writer.saving(fig, str(out), DPI):
             for i in range(len(frames.period)):
-                draw_frame(ax, frames, i, scene)
+                draw(i)
                 writer.grab_frame()
     finally:
-        plt.close(fig)
-    return Rendered(scene, frames, out)
+        close()
+    return Rendered(scene, frames, out, drawer)

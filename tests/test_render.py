@@ -1,6 +1,9 @@
 """``jaxslide render``: the run folder read back, scenario K re-simulated as recorded, the
 frames sampled at the frame rate, the contact arrow exactly while in contact, the GIF
-written, and every bad input refused before any work.
+written, and every bad input refused before any work; the renderer choice (MuJoCo where a GL
+context works, else the top view, said in one line), the MuJoCo scene posed joint by joint by
+name, its arrows and camera by hand, and a real MuJoCo render where GL works here (EGL: Mesa's
+llvmpipe on a CPU machine, the driver's on a GPU one; skipped, saying why, without).
 
 One module-scoped ``jaxslide simulate`` run (4 scenarios, 1.5 s) is rendered at 10 fps; the
 reference is the whole batch simulated with ``record=True`` from the TOML file itself.
@@ -9,6 +12,7 @@ reference is the whole batch simulated with ``record=True`` from the TOML file i
 import dataclasses
 import json
 import math
+import os
 import types
 
 import jax
@@ -21,6 +25,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 
 from jaxslide import render as rd
+from jaxslide import render_mujoco as rm
 from jaxslide.cli import _run_source, main
 from jaxslide.config import load_run_config, read_toml
 from jaxslide.geometry import BumperGeometry
@@ -67,7 +72,7 @@ def run(tmp_path_factory):
     k = int(np.argmax(json.loads((folder / "metrics.json").read_text())
                       ["per_scenario"]["peak_force"]))
     out = base / "k.gif"
-    done = rd.render(folder, k, out, fps=FPS)
+    done = rd.render(folder, k, out, fps=FPS, renderer="topview")
     return types.SimpleNamespace(base=base, config=config, folder=folder, loaded=loaded,
                                  scenarios=scenarios, reference=reference, k=k, out=out,
                                  done=done)
@@ -208,7 +213,7 @@ def test_tune_folder_renders_the_tuned_gains(run, tmp_path):
     sliding = loaded.run.params.controller.sliding
     assert {k: float(getattr(sliding, k)) for k in TUNED} == TUNED
     assert loaded.run.params.controller.mode == "exact" and "tuned" in loaded.gains
-    done = rd.render(folder, run.k, tmp_path / "t.gif", fps=FPS)
+    done = rd.render(folder, run.k, tmp_path / "t.gif", fps=FPS, renderer="topview")
     ref = _reference(loaded.run.params, loaded.run.sim, run.scenarios)
     np.testing.assert_allclose(done.frames.pose, ref.pose[run.k][done.frames.period],
                                atol=POSE_TOLERANCE)
@@ -269,3 +274,292 @@ def test_mp4_needs_ffmpeg(run, tmp_path, capsys, monkeypatch, no_simulation):
     _refused(["render", str(run.folder), "--scenario", "0", "--out", str(tmp_path / "x.mp4")],
              capsys, "writing .mp4 needs ffmpeg, which matplotlib does not find (install it, "
                      "or write a .gif)")
+
+
+# --- The renderer choice and the MuJoCo renderer --------------------------------------------
+
+#: What mujoco.Renderer raises without a working EGL (measured on a machine without libEGL).
+NO_EGL = "'NoneType' object has no attribute 'eglGetCurrentContext'"
+#: Poses and positions set through qpos against the bodies' positions after mj_forward [m]
+#: (float64 arithmetic on both sides: rounding only).
+QPOS_TOLERANCE = 1e-12
+#: A test image [px]: large enough that the 3 cm arrow shaft is a few pixels wide.
+TEST_WIDTH, TEST_HEIGHT = 400, 300
+#: A pixel is the arrow's red where R > RED_RATIO · max(G, B) and R > MIN_LEVEL (of 255; the
+#: bumper's orange has R ≈ 2 G); the arrow's projected midpoint lies within PIXEL_REACH pixels
+#: of such a pixel (without the arrow: not, measured). The pedestrian's leg (blue at alpha 0.5
+#: over the grey floor) raises B - R at its projected centre by more than BLUE_STEP against
+#: the floor alone (measured with llvmpipe: by 33).
+RED_RATIO, MIN_LEVEL, PIXEL_REACH, BLUE_STEP = 3.0, 80, 3, 20.0
+
+
+class _NoGL:
+    """mujoco.Renderer as it fails on a machine without a GL context."""
+
+    def __init__(self, *args, **kwargs):
+        raise AttributeError(NO_EGL)
+
+
+@pytest.fixture
+def no_gl(monkeypatch):
+    """MuJoCo's Renderer fails as it does without EGL: the probe must catch it."""
+    mujoco = rm._mujoco()
+    monkeypatch.setattr(mujoco, "Renderer", _NoGL)
+    return f"no GL backend ({rm.GL_NAMES[rm.select_gl()]}: AttributeError: {NO_EGL})"
+
+
+def test_probe_reports_why_gl_fails(no_gl):
+    assert rm.gl_unavailable() == no_gl
+
+
+def test_auto_falls_back_to_the_top_view_saying_why(run, tmp_path, capsys, no_gl):
+    """The command (``render`` with its default ``renderer="auto"``) says why in one line and
+    writes the top view: the fixture's GIF (drawn with ``renderer="topview"``) frame for
+    frame in size and count."""
+    out = tmp_path / "auto.gif"
+    assert main(["render", str(run.folder), "--scenario", str(run.k), "--out", str(out),
+                 "--fps", str(FPS)]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0] == f"--renderer auto: {no_gl}; drawing the top view", lines
+    with Image.open(out) as gif, Image.open(run.out) as topview:
+        assert gif.size == topview.size and gif.n_frames == topview.n_frames == 15
+
+
+def test_mujoco_without_gl_is_refused_before_any_work(run, tmp_path, no_gl, no_simulation):
+    out = tmp_path / "m.gif"
+    with pytest.raises(ValueError) as refused:
+        rd.render(run.folder, run.k, out, fps=FPS, renderer="mujoco")
+    assert str(refused.value).startswith(
+        f"--renderer mujoco: MuJoCo's offscreen renderer cannot run here: {no_gl}. Set "
+        f"MUJOCO_GL"), refused.value
+    assert "--renderer topview" in str(refused.value)
+    with pytest.raises(ValueError, match=r"--renderer opengl: expected one of auto, mujoco, "
+                                         r"topview"):
+        rd.render(run.folder, run.k, out, fps=FPS, renderer="opengl")
+    assert not out.exists()
+
+
+#: mujoco imported first, without MUJOCO_GL or a display (its default: GLFW), then the probe.
+GLFW_FIRST = """
+import os
+for name in ("MUJOCO_GL", "DISPLAY", "PYOPENGL_PLATFORM"):
+    os.environ.pop(name, None)
+import mujoco
+from mujoco.rendering.classic import gl_context
+before = gl_context.GLContext.__module__
+from jaxslide import render_mujoco as rm
+print(before, rm.select_gl(), os.environ["MUJOCO_GL"], gl_context.GLContext.__module__,
+      rm.gl_unavailable() is None)
+"""
+
+
+def test_select_gl_sets_egl_without_a_display(monkeypatch):
+    """Without a display, EGL, also where mujoco was imported first and took GLFW (in a fresh
+    interpreter: the choice is made at mujoco's import); with one, MUJOCO_GL is left alone."""
+    import subprocess
+    import sys
+
+    done = subprocess.run([sys.executable, "-c", GLFW_FIRST], capture_output=True, text=True,
+                          env=dict(os.environ), timeout=120, check=True)
+    printed = done.stdout.split()
+    assert printed[:4] == ["mujoco.glfw", "egl", "egl", "mujoco.egl"], done.stdout + done.stderr
+    if rm.select_gl() == "egl":  # this process's EGL probe: the same answer
+        assert printed[4] == str(rm.gl_unavailable() is None), done.stdout + done.stderr
+    monkeypatch.delenv("MUJOCO_GL", raising=False)
+    monkeypatch.setenv("DISPLAY", ":0")
+    rm.select_gl()
+    assert "MUJOCO_GL" not in os.environ
+
+
+def _made_up_frames(pose, ped_position, force, gamma):
+    """Frames of a made-up trajectory (no batch axis): pose (T, 3), ped_position (T, P, 2),
+    force and gamma (T, P), at 200 fps (one frame per period)."""
+    pose, force = np.asarray(pose, float), np.asarray(force, float)
+    n = pose.shape[0]
+    traj = types.SimpleNamespace(
+        time=np.arange(n) * 0.005, pose=pose, velocity=np.zeros((n, 2)),
+        ped_position=np.asarray(ped_position, float), ped_force=force,
+        contact_angle=np.asarray(gamma, float))
+    geo = BumperGeometry()
+    return rd.frame_data(traj, 0.005, 200, geo.radius, geo.offset), geo
+
+
+def _model(n_peds=2, extra_joint=False):
+    """The render model (default plant), or with ``extra_joint`` the bare MJCF with a joint
+    ``bumper_x`` (qpos0 = its ref, 0.01 m) between the base's and the pedestrians' joints, as
+    a compliant bumper mount adds."""
+    from jaxslide.model.params import PlantParams
+
+    model = rm.render_model(PlantParams(), [0.1, 0.08][:n_peds], [4.5, 0.0], [0.0, 0.0, 0.0],
+                            0.005, TEST_WIDTH, TEST_HEIGHT)
+    if not extra_joint:
+        return model
+    mujoco = rm._mujoco()
+    from jaxslide.model.mjx_backend import qolo_mjcf
+
+    spec = mujoco.MjSpec.from_string(qolo_mjcf(n_peds, 0.005))
+    bumper = spec.body("bumper")
+    bumper.add_joint(name="bumper_x", type=mujoco.mjtJoint.mjJNT_SLIDE, axis=[1.0, 0.0, 0.0],
+                     ref=0.01)
+    bumper.explicitinertial, bumper.mass, bumper.inertia = True, 0.9, [0.01, 0.01, 0.01]
+    return spec.compile()
+
+
+@pytest.mark.parametrize("extra_joint", [False, True])
+def test_frame_qpos_sets_each_joint_by_name(extra_joint):
+    mujoco = rm._mujoco()
+    frames, geo = _made_up_frames([[1.0, 2.0, 0.5], [-0.5, 0.25, -2.0]],
+                                  [[[3.0, 4.0], [5.0, 6.0]], [[-1.0, 0.5], [0.0, -7.0]]],
+                                  np.zeros((2, 2)), np.zeros((2, 2)))
+    model = _model(extra_joint=extra_joint)
+    data = mujoco.MjData(model)
+    for i, (x, y, theta) in enumerate(frames.pose):
+        qpos = rm.frame_qpos(model, frames, i)
+        hand = {"base_x": x, "base_y": y, "base_yaw": theta,
+                "pedestrian_0_x": frames.ped_position[i, 0, 0],
+                "pedestrian_0_y": frames.ped_position[i, 0, 1],
+                "pedestrian_1_x": frames.ped_position[i, 1, 0],
+                "pedestrian_1_y": frames.ped_position[i, 1, 1]}
+        if extra_joint:
+            hand["bumper_x"] = 0.01  # unknown to the frame: its qpos0
+            assert model.joint("pedestrian_0_x").qposadr[0] == 4  # after bumper_x
+        assert model.nq == len(hand)
+        for name, value in hand.items():
+            assert qpos[model.joint(name).qposadr[0]] == value, name
+        data.qpos[:] = qpos
+        mujoco.mj_forward(model, data)
+        np.testing.assert_allclose(data.body("base").xpos, [x, y, 0.0], atol=QPOS_TOLERANCE)
+        np.testing.assert_allclose(data.body("base").xquat,
+                                   [np.cos(theta / 2), 0.0, 0.0, np.sin(theta / 2)],
+                                   atol=QPOS_TOLERANCE)
+        # At qpos0 (its ref) a mount's joint leaves the bumper where the MJCF puts it.
+        np.testing.assert_allclose(
+            data.body("bumper").xpos,
+            [x + geo.offset * np.cos(theta), y + geo.offset * np.sin(theta), 0.0],
+            atol=QPOS_TOLERANCE)
+        for j in range(2):
+            np.testing.assert_allclose(data.body(f"pedestrian_{j}").xpos,
+                                       [*frames.ped_position[i, j], 0.0], atol=QPOS_TOLERANCE)
+
+
+def test_frame_qpos_names_a_missing_joint():
+    frames, _ = _made_up_frames([[0.0, 0.0, 0.0]], [[[1.0, 0.0], [2.0, 0.0]]],
+                                np.zeros((1, 2)), np.zeros((1, 2)))
+    with pytest.raises(ValueError, match="the render model has no joint 'pedestrian_1_x'"):
+        rm.frame_qpos(_model(n_peds=1), frames, 0)
+
+
+def test_arrow_segment_and_scene_geoms_by_hand():
+    """θ = 0 at (1, 2), γ = 0, 50 N: c = (1 + l + r_b, 2); the arrow, 0.2 m long, runs from
+    (c_x + 0.2, 2) to c at the height given; the scene gets an arrow from there to there and a
+    sphere at c, and nothing without contact."""
+    mujoco = rm._mujoco()
+    frames, geo = _made_up_frames([[1.0, 2.0, 0.0]] * 2, [[[3.0, 2.0]]] * 2, [[50.0], [0.0]],
+                                  [[0.0], [0.0]])
+    c = 1.0 + geo.offset + geo.radius
+    length = 50.0 * rd.FORCE_ARROW_SCALE
+    start, end = rm.arrow_segment(frames, 0, 0, 0.3)
+    np.testing.assert_allclose(start, [c + length, 2.0, 0.3], atol=GEOMETRY_TOLERANCE)
+    np.testing.assert_allclose(end, [c, 2.0, 0.3], atol=GEOMETRY_TOLERANCE)
+    model = _model(n_peds=1)
+    scene = mujoco.MjvScene(model, maxgeom=50)
+    assert rm.add_contacts(scene, frames, 1, 0.3) == 0 and scene.ngeom == 0
+    assert rm.add_contacts(scene, frames, 0, 0.3) == 1 and scene.ngeom == 2
+    arrow, point = scene.geoms[0], scene.geoms[1]
+    assert arrow.type == mujoco.mjtGeom.mjGEOM_ARROW
+    np.testing.assert_allclose(arrow.pos, start, atol=GEOMETRY_TOLERANCE)
+    # The arrow geom's z axis, times its length, is end - start.
+    np.testing.assert_allclose(np.asarray(arrow.mat)[:, 2] * arrow.size[2], end - start,
+                               atol=GEOMETRY_TOLERANCE)
+    assert arrow.size[0] == arrow.size[1] == rm.ARROW_WIDTH
+    assert point.type == mujoco.mjtGeom.mjGEOM_SPHERE
+    np.testing.assert_allclose(point.pos, end, atol=GEOMETRY_TOLERANCE)
+    np.testing.assert_allclose(point.rgba, rm.CONTACT_RGBA, atol=1e-6)
+
+
+def test_camera_by_hand_and_tracking_the_base():
+    pos, axes = rm.camera_frame(0.0, 0.0, 2.0, [1.0, 0.0, 0.5])
+    np.testing.assert_allclose(pos, [-1.0, 0.0, 0.5], atol=GEOMETRY_TOLERANCE)
+    np.testing.assert_allclose(axes, [[0, -1, 0], [0, 0, 1]], atol=GEOMETRY_TOLERANCE)
+    pos, axes = rm.camera_frame(np.pi / 2, np.pi / 2, 3.0, [0.0, 0.0, 0.0])  # straight down
+    np.testing.assert_allclose(pos, [0.0, 0.0, 3.0], atol=GEOMETRY_TOLERANCE)
+    np.testing.assert_allclose(axes, [[1, 0, 0], [0, 1, 0]], atol=GEOMETRY_TOLERANCE)
+    # In the model: an offset from the base fixed in W, looking at the point above the axle.
+    mujoco = rm._mujoco()
+    model = _model()
+    frames, _ = _made_up_frames([[1.0, 2.0, 0.7]], [[[3.0, 4.0], [5.0, 6.0]]],
+                                np.zeros((1, 2)), np.zeros((1, 2)))
+    data = mujoco.MjData(model)
+    data.qpos[:] = rm.frame_qpos(model, frames, 0)
+    mujoco.mj_forward(model, data)
+    azimuth = np.radians(rm.CAMERA_AZIMUTH)  # the attractor lies along +x from the start
+    pos, axes = rm.camera_frame(azimuth, np.radians(rm.CAMERA_ELEVATION), rm.CAMERA_DISTANCE,
+                                [0.0, 0.0, rm.CAMERA_TARGET_HEIGHT])
+    camera = data.camera(rm.CAMERA)
+    np.testing.assert_allclose(camera.xpos, pos + [1.0, 2.0, 0.0], atol=1e-9)
+    mat = camera.xmat.reshape(3, 3)
+    np.testing.assert_allclose(mat[:, :2].T, axes, atol=1e-9)
+    sight = np.array([1.0, 2.0, rm.CAMERA_TARGET_HEIGHT]) - camera.xpos
+    np.testing.assert_allclose(-mat[:, 2], sight / np.linalg.norm(sight), atol=1e-9)
+
+
+def _pixel(model, data, point, width, height):
+    """(row, column) of the world point ``point`` in the image of the camera CAMERA."""
+    camera = data.camera(rm.CAMERA)
+    local = camera.xmat.reshape(3, 3).T @ (np.asarray(point) - camera.xpos)
+    f = (height / 2) / np.tan(np.radians(model.camera(rm.CAMERA).fovy[0]) / 2)
+    return (round(height / 2 - f * local[1] / -local[2]),
+            round(width / 2 + f * local[0] / -local[2]))
+
+
+def _near(mask, pixel):
+    r, c = pixel
+    return mask[max(r - PIXEL_REACH, 0):r + PIXEL_REACH + 1,
+                max(c - PIXEL_REACH, 0):c + PIXEL_REACH + 1].any()
+
+
+def test_mujoco_really_renders(run, tmp_path):
+    """Where MuJoCo can render here: a made-up contact frame shows the red arrow where its
+    midpoint projects and the pedestrian's leg where it stands, the frame without contact no
+    red at all and the leg gone; and ``render`` writes the run's scenario as a GIF of MuJoCo
+    frames."""
+    reason = rm.gl_unavailable()
+    if reason is not None:
+        pytest.skip(f"MuJoCo cannot render here: {reason}")
+    frames, _ = _made_up_frames([[0.0, 0.0, 0.0]] * 2, [[[-0.5, -1.2]], [[-3.0, 3.0]]],
+                                [[100.0], [0.0]], [[-np.pi / 4], [0.0]])
+    scene = rd.scene_of(frames, 0.33, 0.2425, np.array([0.1]), np.array([4.5, 0.0]), 45.0,
+                        "made up")
+    from jaxslide.model.params import PlantParams
+
+    view = rm.MujocoView(PlantParams(), frames, scene, 0.005, TEST_WIDTH, TEST_HEIGHT)
+    try:
+        contact, free = view.render(0), view.render(1)
+        mujoco = rm._mujoco()
+        data = view.data
+        data.qpos[:] = rm.frame_qpos(view.model, frames, 0)
+        mujoco.mj_forward(view.model, data)
+        start, end = rm.arrow_segment(frames, 0, 0, rm.bumper_top(view.model, data))
+        middle = _pixel(view.model, data, (start + end) / 2, TEST_WIDTH, TEST_HEIGHT)
+        leg = _pixel(view.model, data, [-0.5, -1.2, 0.5], TEST_WIDTH, TEST_HEIGHT)
+        view.draw(0)
+        assert view.ax.texts[0].get_text() == "\n".join(rd.status_lines(frames, 0, scene))
+    finally:
+        view.close()
+    assert contact.shape == (TEST_HEIGHT, TEST_WIDTH, 3)
+    for row, column in (middle, leg):
+        assert 0 <= row < TEST_HEIGHT and 0 <= column < TEST_WIDTH, (row, column)
+    r, g, b = (x.astype(float) for x in np.moveaxis(contact, -1, 0))
+    red = (r > RED_RATIO * np.maximum(g, b)) & (r > MIN_LEVEL)
+    assert _near(red, middle), (middle, np.argwhere(red)[:5])
+    r, g, b = (x.astype(float) for x in np.moveaxis(free, -1, 0))
+    assert not ((r > RED_RATIO * np.maximum(g, b)) & (r > MIN_LEVEL)).any()
+    # The pedestrian's leg where frame 0 puts it (blue over the grey floor), gone in frame 1.
+    blue = [float(image[leg][2]) - float(image[leg][0]) for image in (contact, free)]
+    assert blue[0] - blue[1] > BLUE_STEP, blue
+    # The command's path: the run's scenario (2 fps: 3 frames), MuJoCo's figure and size.
+    done = rd.render(run.folder, run.k, tmp_path / "m.gif", fps=2, renderer="mujoco")
+    assert done.renderer == "mujoco"
+    with Image.open(done.out) as gif:
+        assert gif.n_frames == len(done.frames.period) == 3
+        assert gif.size == tuple(round(x * rd.DPI) for x in rm.figure_size())
