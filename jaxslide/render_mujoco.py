@@ -15,16 +15,19 @@ Each frame: ``qpos`` set joint by joint by name from the frame (:func:`frame_qpo
 frame does not know, such as a compliant bumper mount's, stay at ``qpos0``), ``mj_forward``,
 the scene updated, and each contact's force arrow and contact point appended to the scene as
 user geoms (:func:`arrow_segment`: the top view's arrow, ending at the contact point, of
-length :data:`jaxslide.render.FORCE_ARROW_SCALE` · f_n, drawn at the height of the bumper's top
-face, :func:`bumper_top`), rendered, and shown in a matplotlib figure beside the legend and the text box of
-:func:`jaxslide.render.status_lines`.
+length :data:`jaxslide.render.FORCE_ARROW_SCALE` · f_n, drawn at the height of the bumper's
+top face, :func:`bumper_top`), rendered, and shown in a matplotlib figure beside the legend
+and the text box of :func:`jaxslide.render.status_lines`.
+
+The renderer is the probe's verdict (:func:`gl_unavailable`) chosen before any simulation by
+:func:`jaxslide.render.choose_renderer`.
 
 The GL backend is MuJoCo's ``MUJOCO_GL``, read when ``mujoco`` is first imported; on a machine
 without a display (the GPU machines) :func:`select_gl` sets it to ``egl`` if unset.
 :func:`gl_unavailable` tells, by creating and using a tiny ``mujoco.Renderer``, whether
 rendering works, and if not, why. (An ``AttributeError: 'NoneType' object has no attribute
 'eglGetCurrentContext'`` printed at exit is a Renderer that was never closed, collected after
-the EGL module was torn down; every Renderer here is closed.)
+the EGL module was torn down, not a failure to render; every Renderer here is closed.)
 """
 
 from __future__ import annotations
@@ -48,8 +51,9 @@ BASE_BODY, BUMPER_BODY, PED_BODY = "base", "bumper", "pedestrian_{}"
 CAMERA = "render_camera"
 #: The camera looks down at this angle below the horizontal [deg], from this distance [m] to
 #: a point this high above the axle midpoint [m], along the horizontal direction from the
-#: robot's start to the attractor turned by :data:`CAMERA_AZIMUTH` [deg] (positive: to the
-#: left, so that the camera stands behind and to the right of the robot).
+#: robot's start to the attractor turned by :data:`CAMERA_AZIMUTH` [deg] to the left: at 135°
+#: the camera stands ahead of the robot and to its right, facing the bumper (from behind, the
+#: 0.8 m base box hides the bumper and the contacts).
 CAMERA_ELEVATION, CAMERA_DISTANCE, CAMERA_TARGET_HEIGHT, CAMERA_AZIMUTH = 60.0, 3.5, 0.3, 135.0
 #: The rendered image [px] (also the model's offscreen buffer).
 IMAGE_WIDTH, IMAGE_HEIGHT = 800, 600
