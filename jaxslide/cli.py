@@ -553,24 +553,28 @@ def _add_export_parser(sub) -> None:
 def _render(args) -> int:
     from jaxslide import render
 
-    done = render.render(args.run, args.scenario, args.out, fps=args.fps, horizon=args.horizon)
+    done = render.render(args.run, args.scenario, args.out, fps=args.fps, horizon=args.horizon,
+                         renderer=args.renderer)
     frames = done.frames
     print(f"scenario {args.scenario} of {args.run}: {len(frames.period)} frames at {args.fps} "
-          f"fps over {frames.time[-1]:.2f} s, contact in {int(frames.in_contact.any(1).sum())}")
+          f"fps over {frames.time[-1]:.2f} s, contact in {int(frames.in_contact.any(1).sum())}, "
+          f"drawn by {done.renderer}")
     print(f"wrote {done.out}")
     return 0
 
 
 def _add_render_parser(sub) -> None:
-    from jaxslide.render import DEFAULT_FPS
+    from jaxslide.render import DEFAULT_FPS, RENDERERS
 
     r = sub.add_parser(
-        "render", help="animate one scenario of a simulate or tune run as a top view",
+        "render", help="animate one scenario of a simulate or tune run (MuJoCo or top view)",
         description="Re-simulate scenario K of RUN (the --out folder of jaxslide simulate, or "
                     "of jaxslide tune: its config with the tuned gains of gains.json) with its "
-                    "trajectory recorded, and write a top-view animation in the world frame: "
-                    "the robot's hull and bumper arc, the pedestrians, the contact point and "
-                    "the force arrow, the path, the attractor, and t, v, ω, F_c, F_n, γ.")
+                    "trajectory recorded, and write an animation: MuJoCo's offscreen render of "
+                    "the MJCF model where a GL backend works (EGL without a display), else a "
+                    "top view in the world frame (the robot's hull and bumper arc, the path); "
+                    "both with the pedestrians, the contact point and the force arrow, the "
+                    "attractor, and t, v, ω, F_c, F_n, γ.")
     r.add_argument("run", metavar="RUN", help="output folder of jaxslide simulate or tune")
     r.add_argument("--scenario", type=int, required=True, metavar="K",
                    help="index of the scenario in the run's [scenarios], in [0, count)")
@@ -581,6 +585,10 @@ def _add_render_parser(sub) -> None:
                         "sampled at this rate")
     r.add_argument("--horizon", type=float, metavar="S",
                    help="simulated time [s] (default: the run's)")
+    r.add_argument("--renderer", default="auto", metavar="|".join(RENDERERS),
+                   help="mujoco: MuJoCo's offscreen renderer (an error where no GL backend "
+                        "works); topview: the matplotlib top view; auto (default): mujoco "
+                        "where it works, else the top view, saying why")
     r.set_defaults(func=_render, out_is_file=True)
 
 

@@ -448,9 +448,11 @@ def render(run_dir: str | Path, scenario: int, out: str | Path, fps: int = DEFAU
     out.parent.mkdir(parents=True, exist_ok=True)
     writer = animation.writers[writer_name](fps=fps)
     if drawer == "mujoco":
+        from jaxslide.model import mjx_backend
         from jaxslide.render_mujoco import MujocoView
 
-        view = MujocoView(run.params.plant, frames, scene, time_step)
+        robot = mjx_backend.read_robot(run.sim.mjcf) if run.sim.mjcf else mjx_backend.QOLO
+        view = MujocoView(robot, frames, scene, time_step)
         fig, draw, close = view.figure, view.draw, view.close
     else:
         fig, ax = plt.subplots(figsize=figure_size(scene))

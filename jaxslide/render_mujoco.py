@@ -171,10 +171,11 @@ def camera_frame(azimuth: float, elevation: float, distance: float,
     return np.asarray(target, float) - distance * forward, np.stack([x, y])
 
 
-def render_model(plant, ped_radius, attractor, start, timestep: float, width: int = IMAGE_WIDTH,
+def render_model(robot, ped_radius, attractor, start, timestep: float, width: int = IMAGE_WIDTH,
                  height: int = IMAGE_HEIGHT):
-    """The ``mujoco.MjModel`` drawn: :func:`~jaxslide.model.mjx_backend.qolo_mjcf` for the
-    plant's geometry and len(``ped_radius``) pedestrians with the visual additions of the
+    """The ``mujoco.MjModel`` drawn: :func:`~jaxslide.model.mjx_backend.qolo_mjcf` of ``robot``
+    (a :class:`jaxslide.model.mjx_backend.Robot`: Qolo's generated one or the run's MJCF) and
+    len(``ped_radius``) pedestrians with the visual additions of the
     module docstring; ``ped_radius`` (P,) leg radii [m], ``attractor`` (2,) [m], ``start`` (3,)
     the robot's start pose (x, y, θ) (the camera's azimuth is taken from it to the attractor),
     ``timestep`` [s] (the MJCF's; unused here: the model is posed, not stepped), the image
@@ -183,7 +184,7 @@ def render_model(plant, ped_radius, attractor, start, timestep: float, width: in
     from jaxslide.model.mjx_backend import qolo_mjcf
 
     ped_radius = np.asarray(ped_radius, float)
-    spec = mujoco.MjSpec.from_string(qolo_mjcf(len(ped_radius), float(timestep), plant))
+    spec = mujoco.MjSpec.from_string(qolo_mjcf(len(ped_radius), float(timestep), robot))
     spec.visual.global_.offwidth, spec.visual.global_.offheight = int(width), int(height)
     spec.add_texture(name="floor_grid", type=mujoco.mjtTexture.mjTEXTURE_2D,
                      builtin=mujoco.mjtBuiltin.mjBUILTIN_CHECKER, width=64, height=64,
@@ -320,18 +321,18 @@ class MujocoView:
     """Frames of one scenario drawn by ``mujoco.Renderer`` into a matplotlib figure.
 
     ``figure`` is the figure the writer grabs; ``draw(i)`` poses the model at frame i and
-    redraws the image and the text; ``close()`` frees the GL context. ``plant``: the run's
-    PlantParams; ``frames``, ``scene``: :func:`jaxslide.render.frame_data` and
+    redraws the image and the text; ``close()`` frees the GL context. ``robot``: the run's
+    robot (:class:`jaxslide.model.mjx_backend.Robot`); ``frames``, ``scene``: :func:`jaxslide.render.frame_data` and
     :func:`jaxslide.render.scene_of`'s; ``timestep`` [s] the control period.
     """
 
-    def __init__(self, plant, frames: rd.Frames, scene: rd.Scene, timestep: float,
+    def __init__(self, robot, frames: rd.Frames, scene: rd.Scene, timestep: float,
                  width: int = IMAGE_WIDTH, height: int = IMAGE_HEIGHT):
         import matplotlib.pyplot as plt
 
         self._mujoco = mujoco = _mujoco()
         self.frames, self.scene = frames, scene
-        self.model = render_model(plant, scene.ped_radius, scene.attractor, frames.pose[0],
+        self.model = render_model(robot, scene.ped_radius, scene.attractor, frames.pose[0],
                                   timestep, width, height)
         self.data = mujoco.MjData(self.model)
         self.renderer = mujoco.Renderer(self.model, height, width)

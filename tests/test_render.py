@@ -385,12 +385,12 @@ def _made_up_frames(pose, ped_position, force, gamma):
 
 
 def _model(n_peds=2, extra_joint=False):
-    """The render model (default plant), or with ``extra_joint`` the bare MJCF with a joint
-    ``bumper_x`` (qpos0 = its ref, 0.01 m) between the base's and the pedestrians' joints, as
-    a compliant bumper mount adds."""
-    from jaxslide.model.params import PlantParams
+    """The render model (Qolo's generated robot), or with ``extra_joint`` the bare MJCF with one
+    more joint ``bumper_lift`` on the bumper (qpos0 = its ref, 0.01 m) between the mount's and
+    the pedestrians' joints, as a user's robot file might have."""
+    from jaxslide.model import mjx_backend
 
-    model = rm.render_model(PlantParams(), [0.1, 0.08][:n_peds], [4.5, 0.0], [0.0, 0.0, 0.0],
+    model = rm.render_model(mjx_backend.QOLO, [0.1, 0.08][:n_peds], [4.5, 0.0], [0.0, 0.0, 0.0],
                             0.005, TEST_WIDTH, TEST_HEIGHT)
     if not extra_joint:
         return model
@@ -399,9 +399,8 @@ def _model(n_peds=2, extra_joint=False):
 
     spec = mujoco.MjSpec.from_string(qolo_mjcf(n_peds, 0.005))
     bumper = spec.body("bumper")
-    bumper.add_joint(name="bumper_x", type=mujoco.mjtJoint.mjJNT_SLIDE, axis=[1.0, 0.0, 0.0],
+    bumper.add_joint(name="bumper_lift", type=mujoco.mjtJoint.mjJNT_SLIDE, axis=[0.0, 0.0, 1.0],
                      ref=0.01)
-    bumper.explicitinertial, bumper.mass, bumper.inertia = True, 0.9, [0.01, 0.01, 0.01]
     return spec.compile()
 
 
@@ -419,10 +418,12 @@ def test_frame_qpos_sets_each_joint_by_name(extra_joint):
                 "pedestrian_0_x": frames.ped_position[i, 0, 0],
                 "pedestrian_0_y": frames.ped_position[i, 0, 1],
                 "pedestrian_1_x": frames.ped_position[i, 1, 0],
-                "pedestrian_1_y": frames.ped_position[i, 1, 1]}
+                "pedestrian_1_y": frames.ped_position[i, 1, 1],
+                # The mount's joints, unknown to the frame: their qpos0.
+                "bumper_x": 0.0, "bumper_y": 0.0, "bumper_yaw": 0.0}
         if extra_joint:
-            hand["bumper_x"] = 0.01  # unknown to the frame: its qpos0
-            assert model.joint("pedestrian_0_x").qposadr[0] == 4  # after bumper_x
+            hand["bumper_lift"] = 0.01  # unknown to the frame: its qpos0
+            assert model.joint("pedestrian_0_x").qposadr[0] == 7  # after bumper_lift
         assert model.nq == len(hand)
         for name, value in hand.items():
             assert qpos[model.joint(name).qposadr[0]] == value, name
@@ -530,9 +531,9 @@ def test_mujoco_really_renders(run, tmp_path):
                                 [[100.0], [0.0]], [[-np.pi / 4], [0.0]])
     scene = rd.scene_of(frames, 0.33, 0.2425, np.array([0.1]), np.array([4.5, 0.0]), 45.0,
                         "made up")
-    from jaxslide.model.params import PlantParams
+    from jaxslide.model import mjx_backend
 
-    view = rm.MujocoView(PlantParams(), frames, scene, 0.005, TEST_WIDTH, TEST_HEIGHT)
+    view = rm.MujocoView(mjx_backend.QOLO, frames, scene, 0.005, TEST_WIDTH, TEST_HEIGHT)
     try:
         contact, free = view.render(0), view.render(1)
         mujoco = rm._mujoco()
