@@ -451,24 +451,25 @@ def _hil(args) -> int:
     scenario = HilScenario(speed=args.speed, angle=args.angle, behaviour=args.behaviour,
                            pedestrian=args.pedestrian, horizon=args.horizon, seed=args.seed)
     summary = run_hil(args.bundle, scenario, args.out, mode=args.mode, fault=args.fault,
-                      fault_at=args.fault_at, compare=not args.no_compare)
-    keys = ("hil", "jax", "differences", "runtime_exit_code", "periods_to_zero_command",
-            "periods_to_stopped", "log_cycles")
+                      fault_at=args.fault_at, compare=not args.no_compare, plant=args.plant)
+    keys = ("plant", "hil", "jax_backend", "jax", "differences", "runtime_exit_code",
+            "periods_to_zero_command", "periods_to_stopped", "log_cycles", "plant_period_ms")
     print(json.dumps({k: summary[k] for k in keys if k in summary}, indent=1))
     print(f"wrote {Path(args.out) / 'hil.json'}, trace.npz and runtime.jsonl")
     return 0
 
 
 def _add_hil_parser(sub) -> None:
-    from jaxslide.hil import FAULTS, MODES
+    from jaxslide.hil import FAULTS, MODES, PLANTS
 
     h = sub.add_parser(
         "hil", help="hardware in the loop: the robot's runtime process on a simulated Qolo",
         description="Run the runtime (jaxslide-runtime run, its own process, the real serial "
-                    "driver on a pseudo-terminal, the real DAC encoding) against the planar "
-                    "plant of one collision, optionally with a fault injected; compare with the "
-                    "JAX simulation of the same scenario; write DIR/hil.json, trace.npz and "
-                    "the runtime's log.")
+                    "driver on a pseudo-terminal, the real DAC encoding) against a simulated "
+                    "Qolo in one collision (the planar plant, or MuJoCo's C engine with "
+                    "--plant mujoco), optionally with a fault injected; compare with the JAX "
+                    "simulation of the same scenario on the same model (planar or MJX); write "
+                    "DIR/hil.json, trace.npz and the runtime's log.")
     h.add_argument("--bundle", required=True,
                    help="a bundle from 'jaxslide export', or 'paper' for the paper's gains")
     h.add_argument("--speed", type=float, default=1.0, help="approach speed [m/s] (default 1)")
@@ -480,6 +481,9 @@ def _add_hil_parser(sub) -> None:
     h.add_argument("--seed", type=int, default=0, help="sensor noise and offset seed")
     h.add_argument("--mode", default="lockstep", choices=MODES,
                    help="lockstep (deterministic) or realtime (default lockstep)")
+    h.add_argument("--plant", default="planar",
+                   help=f"the simulated robot: {' or '.join(PLANTS)} (MuJoCo's C engine "
+                        "stepping the MJX backend's model in real time; default planar)")
     h.add_argument("--fault", default="none", choices=FAULTS, help="fault to inject")
     h.add_argument("--fault-at", type=float, default=3.0,
                    help="seconds into the scenario (default 3)")

@@ -1,8 +1,16 @@
 """Hardware in the loop without hardware: the robot's runtime, as its own process with its real
-drivers, closing the loop around jaxslide's planar plant (issue 12 §6).
+drivers, closing the loop around a simulated Qolo (issue 12 §6, issue 13).
 
     jaxslide hil --bundle FILE|paper [--speed 1.0 --angle 0.52 ...] [--mode lockstep|realtime]
-                 [--fault KIND --fault-at S] --out DIR
+                 [--plant planar|mujoco] [--fault KIND --fault-at S] --out DIR
+
+The plant (:data:`PLANTS`): ``planar``, jaxslide's planar backend in JAX (the default), or
+``mujoco``, MuJoCo's C engine stepping the MJX backend's MJCF
+(:class:`jaxslide.model.mujoco_c.MujocoPlant`: per physics sub-step the jitted JAX forces, then
+``mj_forward`` and ``mj_Euler``), the simulator users of MuJoCo expect behind a HIL rig. Either
+is stepped ``SimConfig.substeps`` physics sub-steps per control period; the JAX reference
+simulation beside the run uses the same model (``backend="planar"`` or ``"mjx"``,
+:data:`REFERENCE_BACKEND`), so the comparison is like for like.
 
 What talks to what (every link is the real protocol, faked only at the device's own level):
 
@@ -28,12 +36,15 @@ rest, while the runtime configures the sensor and calibrates its offset (about 1
 scenario runs from rest (the simulator's scenarios start already driving, which the robot
 cannot). Faults are injected at ``--fault-at`` seconds into the scenario (:data:`FAULTS`). The
 outputs in DIR: ``hil.json`` (the summary below, and the JAX simulation of the same scenario
-beside it), ``trace.npz`` (per period: time, pose, velocity, pedestrian force, nominal, the
-decoded wheel command) and the runtime's own log ``runtime.jsonl``.
+beside it; the plant, its time per control period ``plant_period_ms`` (median, p99, max [ms])
+and ``loop_compilations``, the JAX compilations in the loop, which the warm-up holds at 0),
+``trace.npz`` (per period: time, pose, velocity, pedestrian force, nominal, the decoded wheel
+command, the plant's time ``plant_seconds``) and the runtime's own log ``runtime.jsonl``.
 """
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import functools
 import json
@@ -61,6 +72,9 @@ from jaxslide.model.scenarios import BEHAVIOURS, PEDESTRIAN_TYPES, build_scenari
 from jaxslide.simulate import SimConfig, SimParams, planner_view, simulate
 
 MODES = ("lockstep", "realtime")
+#: The HIL plants (``--plant``) and the simulator backend of the JAX reference run of each.
+PLANTS = ("planar", "mujoco")
+REFERENCE_BACKEND = {"planar": "planar", "mujoco": "mjx"}
 #: Faults the harness injects: the sensor goes silent, sends NaN, flips 1 % of the bits of
 #: every frame, sends a burst of garbage, resets (its timestamp restarts); the loop overruns
 #: (lockstep: the clock jumps by :data:`OVERRUN_PERIODS`; realtime: the runtime is stopped for
@@ -186,12 +200,18 @@ def trace_metrics(params: SimParams, scenario, trace: dict, horizon: float) -> d
     return out
 
 
-def jax_reference(bundle: rt_bundle.Bundle, scenario: HilScenario) -> dict:
-    """The JAX simulation of the same scenario and controller, measured like the HIL run."""
+def jax_reference(bundle: rt_bundle.Bundle, scenario: HilScenario,
+                  backend: str = "planar") -> dict:
+    """The JAX simulation of the same scenario and controller on the simulator ``backend``
+    (:data:`REFERENCE_BACKEND` of the HIL plant), measured like the HIL run. On ``mjx`` the
+    physics sub-steps are rolled (``remat``, which changes no value of a forward run but float
+    rounding): XLA then compiles MJX's step once instead of ``substeps`` times, 40 % less
+    compilation (21 s instead of 36 s on the 2-core CPU)."""
     params, estimator = sim_params(bundle)
     scenarios = scenario.scenarios()
     result = simulate(params, scenarios, SimConfig(horizon=scenario.horizon, estimator=estimator,
-                                                   record=True))
+                                                   backend=backend, record=True,
+                                                   remat=backend == "mjx"))
     tr = jax.tree_util.tree_map(lambda x: np.asarray(x[0], np.float64), result.trajectory)
     out = {k: float(np.asarray(getattr(result.metrics, k))[0]) for k in REPORTED}
     out["passed"] = bool(tr.pose[-1, 0] > tr.ped_position[-1, 0, 0])
@@ -220,8 +240,20 @@ def _advance(params: SimParams, one, state, command, config: SimConfig):
     return jax.lax.scan(sub, state, None, length=config.substeps)[0]
 
 
+@functools.partial(jax.jit, static_argnames=("planner",))
+def _plan(planner_params, one, pose, time, ped_position, ped_velocity, planner: str):
+    """The planner's nominal command (v, ω) (2,) of one scenario ``one`` (no batch axis) from
+    the plant's pose (3,), time () [s] and pedestrians (P, 2): what :func:`_look` computes,
+    for a plant observed outside JAX (:class:`_MujocoPlant`)."""
+    return stages.get_planner(planner).command(
+        planner_params, pose, time, planner_view(one, ped_position, ped_velocity))
+
+
 class _Plant:
-    """The planar plant of one scenario, stepped one control period at a time. The jitted
+    """The planar plant of one scenario, stepped one control period at a time: ``look(noise)``
+    the observation and the planner's command (the tuple of :func:`_look`, ``noise`` (6,)
+    standard-normal draws of the sensor's), ``advance(command)`` one control period of
+    ``config.substeps`` sub-steps under the wheel command (v, ω) (2,) [m/s, rad/s]. The jitted
     functions take the parameters and the scenario as arguments, so every run of a process
     (every test) reuses one compilation."""
 
@@ -231,8 +263,8 @@ class _Plant:
         # Only the stage names and the sub-steps matter to the plant: one static key.
         key = SimConfig(backend=config.backend, planner=config.planner,
                         substeps=config.substeps)
-        self.look = functools.partial(_look, params, one, config=key)
-        self.advance = functools.partial(_advance, params, one, config=key)
+        self._look = functools.partial(_look, params, one, config=key)
+        self._advance = functools.partial(_advance, params, one, config=key)
         state = stages.get_backend(config.backend).init(params.plant, one)
         # From rest: the robot cannot start already driving as the simulator's scenarios do.
         self.state = state.replace(velocity=jnp.zeros_like(state.velocity))
@@ -241,11 +273,84 @@ class _Plant:
         # would stall the sensor stream (and trip the runtime's watchdog). With the
         # arguments' types of the loop, twice: the first output state may carry other weak
         # types than the initial one.
-        state = self.state
+        start = self.state
         for _ in range(2):
-            jax.block_until_ready(self.look(state, np.zeros(6, np.float32)))
-            state = jax.block_until_ready(self.advance(state, jnp.asarray(np.zeros(2),
-                                                                          jnp.float32)))
+            jax.block_until_ready(self.look(np.zeros(6, np.float32)))
+            self.advance(np.zeros(2))
+        self.state = start
+
+    def look(self, noise):
+        return self._look(self.state, noise)
+
+    def advance(self, command) -> None:
+        self.state = jax.block_until_ready(self._advance(self.state,
+                                                         jnp.asarray(command, jnp.float32)))
+
+
+class _MujocoPlant:
+    """MuJoCo's C engine as the plant (:class:`jaxslide.model.mujoco_c.MujocoPlant`, the MJX
+    backend's model at the physics step ``time_step / config.substeps``), with the interface of
+    :class:`_Plant`: ``look(noise)`` is ``MujocoPlant.observe`` and the planner's command
+    (:func:`_plan`), ``advance(command)`` is ``config.substeps`` calls of ``MujocoPlant.step``.
+
+    From rest, as the planar plant: the MJX backend's initial state drives the base at the
+    nominal speed; here the base's velocities (``qvel[:3]``) and the wheel servos' integrals are
+    zero (the mount starts at rest, the pedestrians as the scenario says)."""
+
+    def __init__(self, params: SimParams, scenario: HilScenario, config: SimConfig):
+        from jaxslide.model.mujoco_c import MujocoPlant
+
+        self.scenario = scenario.scenarios()
+        one = jax.tree_util.tree_map(lambda x: x[0], self.scenario)
+        self.substeps = config.substeps
+        self.engine = MujocoPlant(params.plant, one, params.controller.time_step / config.substeps)
+        self.engine.data.qvel[:3] = 0.0
+        self.engine.servo_integral = np.zeros(2)
+        self._plan = functools.partial(_plan, params.planner, one, planner=config.planner)
+        self.noise_key = one.key
+        # Compiled now (see _Plant), on the loop's argument types, from a copy of the state
+        # that is put back afterwards: the warm-up steps are not part of the run.
+        engine = self.engine
+        saved = (copy.copy(engine.data), engine.sensor.copy(), engine.servo_integral.copy())
+        for _ in range(2):
+            jax.block_until_ready(self.look(np.zeros(6, np.float32)))
+            self.advance(np.zeros(2))
+        engine.data, engine.sensor, engine.servo_integral = saved
+
+    def look(self, noise):
+        obs = self.engine.observe(noise)
+        nominal = self._plan(obs.pose, obs.time, obs.ped_position, obs.ped_velocity)
+        return (obs.wrench, nominal, obs.ped_force, obs.on_arc, obs.pose, obs.velocity,
+                obs.ped_position[0])
+
+    def advance(self, command) -> None:
+        command = np.asarray(command, np.float64)
+        for _ in range(self.substeps):
+            self.engine.step(command)
+
+
+def _make_plant(plant: str, params: SimParams, scenario: HilScenario, config: SimConfig):
+    """The HIL plant named ``plant`` (:data:`PLANTS`), warmed up."""
+    return (_MujocoPlant if plant == "mujoco" else _Plant)(params, scenario, config)
+
+
+class _CompileCounter:
+    """Counts JAX's tracing and compilation events (``/jax/core/compile/...``) while active:
+    the HIL loop holds it at zero (a compilation in the loop stalls the sensor stream)."""
+
+    def __init__(self):
+        self.count = 0
+
+    def _listen(self, event: str, duration: float, **_) -> None:
+        if event.startswith("/jax/core/compile/"):
+            self.count += 1
+
+    def __enter__(self):
+        jax.monitoring.register_event_duration_secs_listener(self._listen)
+        return self
+
+    def __exit__(self, *exc):
+        jax.monitoring.unregister_event_duration_listener(self._listen)
 
 
 def _free_udp_port() -> int:
@@ -267,9 +372,11 @@ class Harness:
 
     def __init__(self, bundle_arg: str, scenario: HilScenario, out: Path, mode: str = "lockstep",
                  fault: str = "none", fault_at: float = 3.0, latency_steps: int = 3,
-                 runtime_python: str = sys.executable):
+                 runtime_python: str = sys.executable, plant: str = "planar"):
         if mode not in MODES:
             raise ValueError(f"--mode {mode!r}: expected one of {list(MODES)}")
+        if plant not in PLANTS:
+            raise ValueError(f"--plant {plant!r}: expected one of {list(PLANTS)}")
         if fault not in FAULTS:
             raise ValueError(f"--fault {fault!r}: expected one of {list(FAULTS)}")
         if not 0.0 <= fault_at <= scenario.horizon:
@@ -281,6 +388,7 @@ class Harness:
         self.scenario, self.out, self.mode = scenario, Path(out), mode
         self.fault, self.fault_at, self.latency_steps = fault, fault_at, latency_steps
         self.python = runtime_python
+        self.plant = plant
         self.period = self.bundle.params.time_step
 
     # -- the runtime process ------------------------------------------------------------------
@@ -304,7 +412,15 @@ class Harness:
         params, estimator = sim_params(self.bundle)
         config = SimConfig(horizon=self.scenario.horizon, estimator=estimator,
                            latency_steps=self.latency_steps)
-        plant = _Plant(params, self.scenario, config)
+        plant = _make_plant(self.plant, params, self.scenario, config)
+        # The sensor noise of every period, drawn before the runtime starts: drawing it (a
+        # compilation) once the runtime's clock has connected could outlast the runtime's
+        # 1 s wait for the sensor's acknowledgement.
+        preroll = int(round(PREROLL / self.period))
+        periods = preroll + int(round(self.scenario.horizon / self.period))
+        noise_keys = jax.random.split(plant.noise_key, periods + 1)
+        noise = np.asarray(jax.vmap(lambda key: jax.random.normal(key, (6,)))(noise_keys),
+                           np.float32)
         rng = np.random.default_rng(self.scenario.seed + 1)
         with tempfile.TemporaryDirectory(prefix="jaxslide-hil-") as tmp:
             tmp = Path(tmp)
@@ -323,7 +439,8 @@ class Harness:
                 listener.setblocking(False)
             proc = self._start_runtime(tmp, slave_path, port)
             try:
-                trace, events = self._loop(plant, fake, dac, operator, port, listener, proc, rng)
+                trace, events = self._loop(plant, noise, fake, dac, operator, port, listener,
+                                           proc, rng)
             finally:
                 try:
                     proc.wait(10 if self.mode == "lockstep" else 0.0)
@@ -343,7 +460,7 @@ class Harness:
                 os.close(slave)
         return self._report(trace, events, proc.returncode)
 
-    def _loop(self, plant, fake, dac, operator, port, listener, proc, rng):
+    def _loop(self, plant, noise, fake, dac, operator, port, listener, proc, rng):
         period = self.period
         lockstep = self.mode == "lockstep"
         conn = None
@@ -368,7 +485,8 @@ class Harness:
         mv = qolo_wheels.DISABLED
         queue = [np.zeros(2)] * self.latency_steps
         records = {k: [] for k in ("time", "pose", "velocity", "ped_forces", "on_arc",
-                                   "ped_position", "nominal", "command", "applied")}
+                                   "ped_position", "nominal", "command", "applied",
+                                   "plant_seconds")}
         events = {"fault_step": fault_step, "fault_time": (fault_step - preroll) * period,
                   "runtime_alive_at_end": True}
         timestamp = 1_000_000
@@ -376,86 +494,94 @@ class Harness:
         seq = 0
         k = 0
         next_deadline = time.monotonic()
-        noise_keys = jax.random.split(plant.noise_key, preroll + steps + 1)
-        noise = np.asarray(jax.vmap(lambda key: jax.random.normal(key, (6,)))(noise_keys),
-                           np.float32)
-        while k < preroll + steps:
-            held = k < preroll
-            wrench, nominal, ped_forces, on_arc, pose, velocity, ped_xy = plant.look(plant.state,
-                                                                                     noise[k])
-            wrench = np.asarray(wrench, np.float64)
-            nominal = np.zeros(2) if held else np.asarray(nominal, np.float64)
-            flags = 0
-            faulting = k >= fault_step and self.fault != "none"
-            if faulting and self.fault == "estop":
-                flags |= int(OperatorFlag.ESTOP)
-            send_operator(operator, ("127.0.0.1", port), seq, float(nominal[0]),
-                          float(nominal[1]), flags)
-            # The sensor.
-            fake.service(0.0)
-            sent = 0
-            if faulting and self.fault == "reset" and k == fault_step:
-                fake.reboot()
-                sent += len(rokubi.BOOT_TEXT)
-                timestamp = 0
-            if faulting and self.fault == "garbage" and k == fault_step:
-                garbage_until = k + int(round(GARBAGE_SECONDS / period))
-            if fake.mode == "run" and not (faulting and self.fault == "silent"):
-                if k < garbage_until:
-                    junk = rng.integers(0, 256, rokubi.FRAME_SIZE, dtype=np.uint8).tobytes()
-                    fake.send(junk)
-                    sent += len(junk)
+        # Nothing may compile in the loop (the plants are warmed up): counted, and reported.
+        with _CompileCounter() as compiles:
+            while k < preroll + steps:
+                held = k < preroll
+                started = time.perf_counter()
+                looked = [np.asarray(x, np.float64) for x in plant.look(noise[k])]
+                wrench, nominal, ped_forces, on_arc, pose, velocity, ped_xy = looked
+                looked = time.perf_counter() - started
+                if held:
+                    nominal = np.zeros(2)
+                flags = 0
+                faulting = k >= fault_step and self.fault != "none"
+                if faulting and self.fault == "estop":
+                    flags |= int(OperatorFlag.ESTOP)
+                send_operator(operator, ("127.0.0.1", port), seq, float(nominal[0]),
+                              float(nominal[1]), flags)
+                # The sensor.
+                fake.service(0.0)
+                sent = 0
+                if faulting and self.fault == "reset" and k == fault_step:
+                    fake.reboot()
+                    sent += len(rokubi.BOOT_TEXT)
+                    timestamp = 0
+                if faulting and self.fault == "garbage" and k == fault_step:
+                    garbage_until = k + int(round(GARBAGE_SECONDS / period))
+                if fake.mode == "run" and not (faulting and self.fault == "silent"):
+                    if k < garbage_until:
+                        junk = rng.integers(0, 256, rokubi.FRAME_SIZE, dtype=np.uint8).tobytes()
+                        fake.send(junk)
+                        sent += len(junk)
+                    else:
+                        nan = faulting and self.fault == "nan"
+                        values = np.full(6, np.nan) if nan else wrench
+                        frame = rokubi.encode_frame(values, timestamp % 2**32)
+                        if faulting and self.fault == "bitflip":
+                            bits = np.unpackbits(np.frombuffer(frame, np.uint8))
+                            bits ^= (rng.random(bits.size) < BIT_ERROR_RATE).astype(np.uint8)
+                            frame = np.packbits(bits).tobytes()
+                        fake.send(frame)
+                        sent += len(frame)
+                timestamp += int(round(period * 1e6))
+                # Signals and overruns.
+                if faulting and k == fault_step:
+                    self._signal_fault(proc)
+                overrun = faulting and self.fault == "overrun" and k == fault_step
+                jump = OVERRUN_PERIODS if overrun else 0
+                # One cycle of the runtime.
+                alive = True
+                if lockstep:
+                    seq += 1 + jump
+                    try:
+                        conn.sendall(_TICK.pack(seq, seq * period, sent, 0))
+                        alive = self._await_cycle(conn, fake, proc)
+                    except OSError:
+                        alive = False
                 else:
-                    values = (np.full(6, np.nan) if faulting and self.fault == "nan" else wrench)
-                    frame = rokubi.encode_frame(values, timestamp % 2**32)
-                    if faulting and self.fault == "bitflip":
-                        bits = np.unpackbits(np.frombuffer(frame, np.uint8))
-                        bits ^= (rng.random(bits.size) < BIT_ERROR_RATE).astype(np.uint8)
-                        frame = np.packbits(bits).tobytes()
-                    fake.send(frame)
-                    sent += len(frame)
-            timestamp += int(round(period * 1e6))
-            # Signals and overruns.
-            if faulting and k == fault_step:
-                self._signal_fault(proc)
-            jump = OVERRUN_PERIODS if (faulting and self.fault == "overrun" and k == fault_step) else 0
-            # One cycle of the runtime.
-            alive = True
-            if lockstep:
-                seq += 1 + jump
-                try:
-                    conn.sendall(_TICK.pack(seq, seq * period, sent, 0))
-                    alive = self._await_cycle(conn, fake, proc)
-                except OSError:
-                    alive = False
-            else:
-                seq += 1
-                next_deadline += period * (1 + jump)
-                time.sleep(max(0.0, next_deadline - time.monotonic()))
-            if (not alive or proc.poll() is not None) and events["runtime_alive_at_end"]:
-                events.update(runtime_alive_at_end=False, runtime_gone_step=k)
-                try:
-                    proc.wait(CYCLE_TIMEOUT)  # the supervisor's last transfers are sent by then
-                except subprocess.TimeoutExpired:
-                    pass
-            mv = self._drain_dac(dac, mv)
-            command = np.array(qolo_wheels.body_velocity_from_millivolts(mv))
-            queue.append(command)
-            applied = queue.pop(0)
-            for _ in range(1 + jump):
-                if not held:
-                    plant.state = plant.advance(plant.state, jnp.asarray(applied, jnp.float32))
-            for name, value in (("time", (k - preroll) * period), ("pose", pose),
-                                ("velocity", velocity), ("ped_forces", ped_forces),
-                                ("on_arc", on_arc),
-                                ("ped_position", ped_xy), ("nominal", nominal),
-                                ("command", command), ("applied", applied)):
-                records[name].append(np.asarray(value, np.float64))
-            k += 1 + jump
-            if not events["runtime_alive_at_end"] and k > events["runtime_gone_step"] + 200:
-                break
+                    seq += 1
+                    next_deadline += period * (1 + jump)
+                    time.sleep(max(0.0, next_deadline - time.monotonic()))
+                if (not alive or proc.poll() is not None) and events["runtime_alive_at_end"]:
+                    events.update(runtime_alive_at_end=False, runtime_gone_step=k)
+                    try:
+                        proc.wait(CYCLE_TIMEOUT)  # the supervisor's last transfers are sent
+                    except subprocess.TimeoutExpired:
+                        pass
+                mv = self._drain_dac(dac, mv)
+                command = np.array(qolo_wheels.body_velocity_from_millivolts(mv))
+                queue.append(command)
+                applied = queue.pop(0)
+                started = time.perf_counter()
+                for _ in range(1 + jump):
+                    if not held:
+                        plant.advance(applied)
+                # The plant's time of one control period: observation, planner, sub-steps.
+                plant_seconds = looked + (time.perf_counter() - started) / (1 + jump)
+                for name, value in (("time", (k - preroll) * period), ("pose", pose),
+                                    ("velocity", velocity), ("ped_forces", ped_forces),
+                                    ("on_arc", on_arc),
+                                    ("ped_position", ped_xy), ("nominal", nominal),
+                                    ("command", command), ("applied", applied),
+                                    ("plant_seconds", plant_seconds)):
+                    records[name].append(np.asarray(value, np.float64))
+                k += 1 + jump
+                if not events["runtime_alive_at_end"] and k > events["runtime_gone_step"] + 200:
+                    break
         if conn is not None:
             conn.close()  # the runtime sees the clock end and shuts down cleanly
+        events["loop_compilations"] = compiles.count
         trace = {name: np.stack(v) for name, v in records.items()}
         return trace, events
 
@@ -511,10 +637,16 @@ class Harness:
         summary = trace_metrics(params, self.scenario.scenarios(),
                                 {k: v[scenario_part] for k, v in trace.items()},
                                 self.scenario.horizon)
+        # The plant's time per control period in the scenario (the pre-roll holds it) [ms]:
+        # the real-time budget is the period, with the runtime's cycle beside it.
+        stepped = trace["plant_seconds"][scenario_part] * 1e3
         out = {"bundle": self.bundle_arg, "bundle_sha256": self.bundle.sha256,
                "scenario": dataclasses.asdict(self.scenario), "mode": self.mode,
-               "fault": self.fault, "fault_at": self.fault_at, "runtime_exit_code": returncode,
-               "hil": summary, **events}
+               "plant": self.plant, "fault": self.fault, "fault_at": self.fault_at,
+               "runtime_exit_code": returncode, "hil": summary,
+               "plant_period_ms": {"median": float(np.median(stepped)),
+                                   "p99": float(np.percentile(stepped, 99)),
+                                   "max": float(np.max(stepped))}, **events}
         if self.fault != "none":
             after = t >= events["fault_time"]
             command = trace["command"][scenario_part][after]
@@ -536,12 +668,16 @@ class Harness:
 
 
 def run_hil(bundle: str, scenario: HilScenario, out, mode="lockstep", fault="none",
-            fault_at=3.0, compare=True) -> dict:
-    """A HIL run and, with ``compare``, the JAX simulation of the same scenario beside it."""
-    harness = Harness(bundle, scenario, Path(out), mode=mode, fault=fault, fault_at=fault_at)
+            fault_at=3.0, compare=True, plant="planar") -> dict:
+    """A HIL run on ``plant`` (:data:`PLANTS`) and, with ``compare``, the JAX simulation of the
+    same scenario on the same model (:data:`REFERENCE_BACKEND`) beside it: ``summary["jax"]``,
+    its backend ``summary["jax_backend"]`` and ``summary["differences"]`` (HIL minus JAX)."""
+    harness = Harness(bundle, scenario, Path(out), mode=mode, fault=fault, fault_at=fault_at,
+                      plant=plant)
     summary = harness.run()
     if compare:
-        summary["jax"] = jax_reference(harness.bundle, scenario)
+        summary["jax_backend"] = REFERENCE_BACKEND[plant]
+        summary["jax"] = jax_reference(harness.bundle, scenario, REFERENCE_BACKEND[plant])
         hil, ref = summary["hil"], summary["jax"]
         summary["differences"] = {k: hil[k] - ref[k] for k in
                                   ("peak_force", "onset_time", "transient_time", "mean_force",

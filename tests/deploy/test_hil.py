@@ -1,5 +1,6 @@
 """Hardware in the loop without hardware (issue 12 §6): the runtime as its own process, its
-real Rokubi driver on a pseudo-terminal and its real DAC encoding, around the planar plant.
+real Rokubi driver on a pseudo-terminal and its real DAC encoding, around the planar plant or
+(``--plant mujoco``, issue 13) MuJoCo's C engine.
 
 Lockstep mode (deterministic). With the paper's gains, Experiment A collisions slide at
 F_n ± 20 N after the transient and pass the pedestrian, as the JAX simulation of the same
@@ -7,7 +8,9 @@ scenario does; with the gains of the H100 tuning run (benchmarks/results/tune_gp
 exported) the robot passes and the HIL run reproduces the JAX simulation, which for those gains
 does not hold F_n ± 20 N in these head-on collisions (README, "Deploying on Qolo"). Each
 injected fault ends in a stopped robot within the stated periods, with the fault in the log and
-the cycles logged before it intact.
+the cycles logged before it intact. On MuJoCo the robot runs, contacts and slides with its
+commands inside Qolo's limits, and the run differs from the MJX simulation of the same model as
+the planar run differs from the planar simulation: by the start from rest.
 """
 
 from __future__ import annotations
@@ -16,8 +19,10 @@ import json
 import math
 from pathlib import Path
 
+import numpy as np
 import pytest
 from jaxslide_runtime import qolo
+from jaxslide_runtime.drivers import qolo_wheels
 from jaxslide_runtime.log import read_log
 
 from jaxslide.export import export
@@ -40,6 +45,21 @@ MARGIN_PERIODS = 3
 IMMEDIATE_PERIODS = 2
 #: Periods of cycles a SIGKILL may lose (the log's flush interval, 0.5 s, plus scheduling).
 KILL_LOSS_PERIODS = 150
+
+#: HIL on MuJoCo C against the MJX simulation (Experiment A, paper gains, 1 m/s, lockstep).
+#: Measured on the 2-core CPU (seeds 0 and 1; 0.75 and 1.25 m/s in brackets): peak +0.57 N
+#: (+0.11, +1.5), mean sliding force -3.6 and -3.9 N (+0.1, -6.3), transient within one
+#: period, contact later by 0.280 s (0.215, 0.345). The planar HIL run differs from the planar
+#: simulation by as much (README), so these are the start from rest, not the engine: the
+#: contact comes later by the lost ramp v / (2 a) (0.25 s at 1 m/s, a the runtime's 2 m/s²)
+#: plus the command latency and the servos' lag (0.03 s); the mean moves with it because the
+#: robot turns for less time before the pedestrian's centre. The bounds: a few times what was
+#: measured, well under the quantities themselves (a 375 N peak, a 45 N sliding force).
+MUJOCO_PEAK_DIFFERENCE = 5.0  # [N]
+MUJOCO_MEAN_DIFFERENCE = 6.0  # [N]
+MUJOCO_TRANSIENT_DIFFERENCE = 2 * qolo.CONTROL_PERIOD  # [s]
+#: Latest contact beyond the lost ramp [s] (measured 0.030 s).
+MUJOCO_ONSET_SLACK = 0.06
 
 #: The gains of a real tuning run (the H100 run of configs/tune_gpu.toml).
 TUNED_GAINS = Path(__file__).parents[2] / "benchmarks/results/tune_gpu_h100/gains.json"
@@ -117,10 +137,48 @@ def test_hil_flags_are_checked_before_any_work(tmp_path, capsys):
 
     cases = [(["--speed", "9"], "--speed 9"), (["--angle", "3"], "--angle 3"),
              (["--behaviour", "dancing"], "--behaviour 'dancing'"),
-             (["--fault-at", "99"], "--fault-at 99"), (["--horizon", "0.1"], "--horizon 0.1")]
+             (["--fault-at", "99"], "--fault-at 99"), (["--horizon", "0.1"], "--horizon 0.1"),
+             (["--plant", "bullet"], "--plant 'bullet': expected one of ['planar', 'mujoco']")]
     for extra, words in cases:
         assert main(["hil", "--bundle", "paper", "--out", str(tmp_path / "o"), *extra]) == 2
         assert words in capsys.readouterr().err
     assert main(["hil", "--bundle", str(tmp_path / "none.npz"), "--out", str(tmp_path / "o")]) == 2
     assert "no such file" in capsys.readouterr().err
     assert not (tmp_path / "o" / "runtime.jsonl").exists()
+
+
+def test_hil_on_mujoco_runs_contacts_and_agrees_with_mjx(tmp_path):
+    speed = 1.0
+    summary = run_hil("paper", HilScenario(speed=speed, horizon=3.5), tmp_path, plant="mujoco")
+    assert summary["runtime_exit_code"] == 0, (tmp_path / "runtime.stderr").read_text()
+    saved = json.loads((tmp_path / "hil.json").read_text())
+    assert saved["plant"] == "mujoco" and saved["jax_backend"] == "mjx"
+    assert saved["loop_compilations"] == 0  # warmed up before the runtime started
+    trace = np.load(tmp_path / "trace.npz")
+    run = trace["time"] >= 0
+    # From rest, at the scenario's start pose; then it drives up to the approach speed.
+    velocity, pose = trace["velocity"][run], trace["pose"][run]
+    assert np.all(velocity[0] == 0.0) and np.all(trace["pose"][0] == pose[0])
+    assert velocity[:, 0].max() >= 0.95 * speed
+    # Contact on the sensed arc, and the law slides: the runtime's force estimate is the plant's.
+    hil, ref = summary["hil"], summary["jax"]
+    assert trace["on_arc"][run].any() and hil["peak_force"] > qolo.PAPER_GAINS["force_limit"]
+    for result in (hil, ref):
+        assert result["settled"] == 1.0 and result["passed"], result
+        assert abs(result["mean_force"] - qolo.PAPER_GAINS["force_limit"]) <= BAND, result
+    # The runtime's commands (as the DAC carried them) within Qolo's limits, up to one DAC step
+    # per wheel (each value, and each change between periods).
+    command = trace["command"]
+    quantum = np.array([qolo_wheels.LINEAR_QUANTUM, qolo_wheels.ANGULAR_QUANTUM])
+    assert np.all(np.abs(command) <= np.array([qolo.MAX_SPEED, qolo.MAX_TURN_RATE]) + quantum)
+    rate = np.array([qolo.MAX_ACCELERATION, qolo.MAX_ANGULAR_ACCELERATION])
+    assert np.all(np.abs(np.diff(command, axis=0)) <= rate * qolo.CONTROL_PERIOD + 2 * quantum)
+    # Against the MJX simulation of the same model.
+    diff = summary["differences"]
+    assert abs(diff["peak_force"]) <= MUJOCO_PEAK_DIFFERENCE, diff
+    assert abs(diff["mean_force"]) <= MUJOCO_MEAN_DIFFERENCE, diff
+    assert abs(diff["transient_time"]) <= MUJOCO_TRANSIENT_DIFFERENCE, diff
+    ramp = speed / (2 * qolo.MAX_ACCELERATION)
+    assert ramp <= diff["onset_time"] <= ramp + MUJOCO_ONSET_SLACK, diff
+    log = read_log(tmp_path / "runtime.jsonl")
+    assert log.skipped == 0 and not [e for e in log.events if e["event"] == "fault"]
