@@ -28,7 +28,6 @@ from jaxslide.model.scenarios import Scenarios
 mujoco = mjx_backend.mujoco
 
 
-@functools.partial(jax.jit, static_argnames="robot")
 def _applied(plant: PlantParams, scenario: Scenarios, qpos, qvel, time, wrench, servo_integral,
              command, robot) -> mjx_backend.Applied:
     view = mjx_backend.planar_view(qpos, qvel, time, wrench, servo_integral, robot)
@@ -36,10 +35,6 @@ def _applied(plant: PlantParams, scenario: Scenarios, qpos, qvel, time, wrench, 
     return mjx_backend.applied_forces(plant, scenario, view, qvel[base], command, robot)
 
 
-_sensor_wrench = jax.jit(mjx_backend.sensor_wrench, static_argnames="robot")
-
-
-@functools.partial(jax.jit, static_argnames="robot")
 def _observe(plant: PlantParams, scenario: Scenarios, qpos, qvel, time, wrench, servo_integral,
              noise, robot) -> Observation:
     state = mjx_backend.MjxState(data=_Data(qpos, qvel, time), sensor=wrench,
@@ -73,6 +68,13 @@ class MujocoPlant:
         self.data = mujoco.MjData(self.model)
         mjx_backend.set_plant_c(self.model, self.data, plant, scenario.ped_mass, robot)
         self.plant, self.scenario, self.robot = plant, scenario, robot
+        # The parameters and the scenario bound into this plant's own compiled functions (as
+        # constants): a call then passes the state's few arrays, not some 50 leaves, which
+        # were most of a sub-step's cost.
+        self._applied = jax.jit(functools.partial(_applied, plant, scenario, robot=robot))
+        self._sensor_wrench = jax.jit(functools.partial(mjx_backend.sensor_wrench, plant,
+                                                        robot=robot))
+        self._observe = jax.jit(functools.partial(_observe, plant, scenario, robot=robot))
         start = mjx_backend.init(plant, scenario, robot)
         self.data.qpos[:] = np.asarray(start.data.qpos, np.float64)
         self.data.qvel[:] = np.asarray(start.data.qvel, np.float64)
@@ -85,23 +87,21 @@ class MujocoPlant:
 
     def _args(self):
         d = self.data
-        return (self.plant, self.scenario, d.qpos, d.qvel, d.time, self.sensor,
-                self.servo_integral)
+        return (d.qpos, d.qvel, d.time, self.sensor, self.servo_integral)
 
     def step(self, command) -> None:
-        applied = _applied(*self._args(), jnp.asarray(command), robot=self.robot)
+        applied = self._applied(*self._args(), np.asarray(command, np.float64))
         m, d = self.model, self.data
         d.qfrc_applied[:] = np.asarray(applied.qfrc, np.float64)
         d.xfrc_applied[:] = np.asarray(applied.xfrc, np.float64)
         mujoco.mj_forward(m, d)
-        self.sensor = np.asarray(_sensor_wrench(self.plant, d.qpos, d.qvel, d.sensordata,
-                                                robot=self.robot), np.float64)
+        self.sensor = np.asarray(self._sensor_wrench(d.qpos, d.qvel, d.sensordata), np.float64)
         mujoco.mj_Euler(m, d)
         self.servo_integral = self.servo_integral + self.timestep * np.asarray(
             applied.servo_rate, np.float64)
 
     def observe(self, noise) -> Observation:
-        return _observe(*self._args(), jnp.asarray(noise), robot=self.robot)
+        return self._observe(*self._args(), np.asarray(noise))
 
     def state(self) -> np.ndarray:
         """(nq + nv + 6 + 2,) qpos, qvel, the sensor path's wrench and the servo integrals."""
