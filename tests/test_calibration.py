@@ -1,6 +1,7 @@
 """The calibration generator (SPEC §8) and the bumper sensor model it shares with the
 simulator (SPEC §6): config boundary, reproducibility, splits, decimation, the applied
-reference wrench, and the bypass / lag distortions of the on-board reading."""
+reference wrench, and the bypass / lag distortions of the on-board reading; the ``mujoco``
+source (the MJX model's mount) against the planar sensor model."""
 
 import dataclasses
 import json
@@ -15,6 +16,7 @@ from jaxslide.geometry import BumperGeometry, contact_wrench
 from jaxslide.estimation import calibration as cal
 from jaxslide.estimation.dataset import SAMPLE_RATE, load_dataset
 from jaxslide.model import planar
+from jaxslide.model.mjx_backend import MOUNT_STIFFNESS
 from jaxslide.model.params import BumperSensor, PlantParams
 from jaxslide.validate import ConfigError
 
@@ -27,6 +29,19 @@ SETTLED_RTOL = 1e-5
 QUASI_STATIC_GAIN_ATOL = 0.015
 #: Noise bound: |x| ≤ this many standard deviations for every sample (N ≈ 10⁴ draws).
 NOISE_SIGMAS = 6.0
+#: The mujoco source against the planar one on slow profiles. To second order in the
+#: frequency the mount k / (m s² + c s + k) under MJX's Euler step (implicit damping, explicit
+#: spring and force) is 1 - τ s + (τ² - m / k - τ dt / 2) s², the planar backward-Euler lag
+#: 1 - τ s + (τ² + τ dt / 2) s² (dt the 1.6 kHz sub-step): the same delay τ, the readings
+#: differ by (m / k + τ dt) ü of the transmitted wrench u. The shell also turns on its mount
+#: by M_z / (k r_b²), and the sensor's axes with it: |ΔF| ≤ that × |F| more. The bound is
+#: these terms times this margin, for the neglected third order (~ω τ of the second at ≤ 1 Hz)
+#: and the numerical derivatives of the 400 Hz force.
+MOUNT_BOUND_MARGIN = 2.0
+#: Settled: from this long after the rest ends [s] (10 τ at the default lag).
+SETTLE_TIME = 0.1
+#: A planar lag this much longer than the mount's τ must fail the bound (the control).
+LAG_CONTROL = 1.1
 
 # A sensor with the values the hand-worked numbers below use (independent of the defaults).
 HAND_SENSOR = BumperSensor(bypass_base=0.10, bypass_side=0.20, bypass_stiffening=0.15,
@@ -55,8 +70,12 @@ def test_config_files():
     assert default.sensor == PlantParams().sensor and default.geometry == PlantParams().geometry
     small = cal.load_calibration_config(CONFIGS / "calibration_small.toml")
     assert (small.angle_count, len(small.heights), small.duration) == (3, 2, 2.0)
-    for config in (default, small):
+    mujoco = cal.load_calibration_config(CONFIGS / "calibration_mujoco.toml")
+    assert mujoco == cal.CalibrationConfig(source="mujoco") and default.source == "planar"
+    for config in (default, small, mujoco):
         assert cal.calibration_config_from_dict(cal.config_to_dict(config)) == config
+    # The planar source's light configs need no MuJoCo limit (one sub-step, a light shell).
+    cal.calibration_config_from_dict({"lag_substeps": 1, "sensor": {"shell_mass": 0.0}})
 
 
 def test_config_grid_within_the_arc():
@@ -80,6 +99,14 @@ def test_config_grid_within_the_arc():
     ({"sensor": {"bypass_side": 0.9}}, "must stay below 1"),
     ({"geometry": {"radius": 0.0}}, "calibration.geometry.radius = 0.0 is outside"),
     ({"angle_count": 1, "heights": [0.0], "repetitions": 1}, "at least 2 are needed"),
+    ({"source": "bullet"}, "calibration.source = 'bullet' is not one of ['planar', 'mujoco']"),
+    ({"source": 1}, "calibration.source = 1 is not one of ['planar', 'mujoco']"),
+    ({"source": "mujoco", "sensor": {"shell_mass": 0.0}},
+     "calibration.sensor.shell_mass = 0.0: source = 'mujoco' needs a shell of positive mass"),
+    ({"source": "mujoco", "sensor": {"shell_mass": 0.05}},
+     ("source = 'mujoco' with sensor.shell_mass = 0.05 kg and lag_substeps = 4: the mount's "
+      "ω dt = 1.25 must stay below 1.0")),
+    ({"source": "mujoco", "lag_substeps": 1}, "lag_substeps = 1: the mount's ω dt = 1.18"),
 ])
 def test_config_errors_name_field_value_range(table, expected):
     with pytest.raises(ConfigError) as e:
@@ -376,3 +403,115 @@ def test_write_calibration(tmp_path, small):
     assert meta["sample_rate"] == 200.0 and "measured (N, 6)" in meta["description"]
     assert meta["files"]["train"]["sequences"] == data["train"].num_sequences
     np.testing.assert_allclose(meta["grid"]["angles"], cal.grid_angles(config))
+
+
+# --- the mujoco source -------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def small_mujoco(small):
+    """The small config with source = "mujoco" (generated once: one compilation of the MJX
+    reader, reused by the other mujoco tests, which keep its chunk and length)."""
+    config, planar_data = small
+    config = dataclasses.replace(config, source="mujoco")
+    return config, cal.generate_calibration(config), planar_data
+
+
+def _test_forces(config, profile):
+    """The applied f_n, f_t (S, T) at 400 Hz of a profile's test set (its own stream)."""
+    fn, ft = cal.profile_forces(profile, np.random.default_rng(
+        [config.seed, cal._STREAM_TEST, cal.PROFILES.index(profile)]),
+        config.angle_count * len(config.heights) * config.test_repetitions, config)
+    return fn.astype(np.float32), ft.astype(np.float32)
+
+
+def _noise_free_mount(config, data, profile):
+    """The mujoco reading without noise of a profile's test recordings, (S, samples, 6)."""
+    test = data[f"test_{profile}"]
+    fn, ft = _test_forces(config, profile)
+    zeros = np.zeros((test.num_sequences, config.samples, 6), np.float32)
+    return cal.mount_reading(config.sensor, config.geometry, test.angle, test.height, fn, ft,
+                             zeros, substeps=config.lag_substeps, chunk=cal._mount_chunk(config))
+
+
+def test_mujoco_source_keeps_the_forces_and_changes_only_the_reading(small_mujoco):
+    _, mujoco_data, planar_data = small_mujoco
+    assert mujoco_data.keys() == planar_data.keys()
+    for name, m in mujoco_data.items():
+        p = planar_data[name]
+        for field in ("applied", "sequence", "profile", "point", "angle", "height"):
+            np.testing.assert_array_equal(getattr(m, field), getattr(p, field), err_msg=name)
+        assert not np.array_equal(m.measured, p.measured), name
+
+
+def test_mujoco_source_is_deterministic(small_mujoco):
+    config, data, _ = small_mujoco  # (config, mujoco splits, planar splits)
+    again = cal.generate_calibration(config)
+    for name in data:
+        for field in data[name]._fields:
+            np.testing.assert_array_equal(getattr(again[name], field), getattr(data[name], field))
+
+
+def test_mujoco_source_reads_the_planar_models_slow_profiles(small_mujoco):
+    """Once the lag has settled, the mount's reading of the slow test profiles is the planar
+    model's within the second-order bound of :data:`MOUNT_BOUND_MARGIN` on F_x, F_y, M_z, and
+    equal on F_z (both: cross-talk and noise only). Control: a planar lag 10 % longer than the
+    mount's τ breaks the bound."""
+    config, mujoco_data, planar_data = small_mujoco
+    s, g = config.sensor, config.geometry
+    m, p = mujoco_data["test_slow"], planar_data["test_slow"]
+    n, samples = m.num_sequences, config.samples
+    fn, ft = _test_forces(config, "slow")
+    u = np.asarray(planar.bumper_transmission(s, g, m.angle[:, None], fn, ft), np.float64)
+    u2 = np.gradient(np.gradient(u, 1.0 / cal.GENERATION_RATE, axis=1),
+                     1.0 / cal.GENERATION_RATE, axis=1)
+    dt = 1.0 / (cal.GENERATION_RATE * config.lag_substeps)
+    turn = np.abs(u[..., 2]).max() / (MOUNT_STIFFNESS * g.radius**2)  # [rad]
+    bound = MOUNT_BOUND_MARGIN * (
+        (s.shell_mass / MOUNT_STIFFNESS + s.lag * dt) * np.abs(u2).max((0, 1))
+        + turn * np.array([1.0, 1.0, 0.0]) * np.abs(u[..., :2]).max()) + FORCE_ATOL
+    settled = int(round((cal.REST_TIME + SETTLE_TIME) * SAMPLE_RATE))
+    diff = (m.measured - p.measured).reshape(n, samples, 6)[:, settled:]
+    worst = np.abs(diff[..., [0, 1, 5]]).max((0, 1))
+    assert np.all(worst <= bound), (worst, bound)
+    np.testing.assert_allclose(diff[..., 2], 0.0, atol=FORCE_ATOL)
+    assert np.abs(u[..., :2]).max() > 50.0  # the profiles did push
+
+    mount = _noise_free_mount(config, mujoco_data, "slow")
+    longer = np.asarray(cal.on_board_reading(
+        s.replace(lag=LAG_CONTROL * s.lag), g, jnp.asarray(m.angle), jnp.asarray(m.height),
+        jnp.asarray(fn), jnp.asarray(ft), jnp.zeros((n, samples, 6)),
+        substeps=config.lag_substeps))
+    off = np.abs((mount - longer)[:, settled:][..., [0, 1, 5]]).max((0, 1))
+    assert np.any(off > bound), (off, bound)
+
+
+def test_mujoco_lever_arm_moments_are_instantaneous(small_mujoco):
+    """The shell cannot roll or pitch on its mount: M_x, M_y are the mount's constraint
+    moments, h F_yS and -h F_xS of the force *applied through the shell now* (the planar
+    model lags them with F). Checked on the slow and impulse test sets against
+    ``sensor_output`` of the unlagged transmitted wrench, within the shell's turn on its
+    mount (M_z / (k r_b²) of |M|) and float32; the planar reading misses them on impulses by
+    far more."""
+    config, mujoco_data, _ = small_mujoco
+    s, g = config.sensor, config.geometry
+    for profile in ("slow", "impulse"):
+        test = mujoco_data[f"test_{profile}"]
+        fn, ft = _test_forces(config, profile)
+        u = np.asarray(planar.bumper_transmission(s, g, test.angle[:, None], fn, ft))
+        zeros = jnp.zeros((test.num_sequences, config.samples, 6))
+        now = np.asarray(planar.sensor_output(s, g, jnp.asarray(u[:, ::cal.DECIMATION]),
+                                              jnp.asarray(fn[:, ::cal.DECIMATION]),
+                                              jnp.asarray(test.height)[:, None], jnp.zeros(6),
+                                              zeros))
+        mount = _noise_free_mount(config, mujoco_data, profile)
+        turn = np.abs(u[..., 2]).max() / (MOUNT_STIFFNESS * g.radius**2)
+        bound = turn * np.abs(now[..., 3:5]).max() + FORCE_ATOL
+        np.testing.assert_allclose(mount[..., 3:5], now[..., 3:5], rtol=0, atol=bound,
+                                   err_msg=profile)
+        assert np.abs(now[..., 3:5]).max() > 5.0  # 10 cm above the origin: moments were there
+        if profile == "impulse":
+            lagged = np.asarray(cal.on_board_reading(
+                s, g, jnp.asarray(test.angle), jnp.asarray(test.height), jnp.asarray(fn),
+                jnp.asarray(ft), zeros, substeps=config.lag_substeps))
+            assert np.abs(lagged[..., 3:5] - now[..., 3:5]).max() > 100 * bound

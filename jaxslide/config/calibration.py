@@ -3,8 +3,8 @@
 The file's top level holds the fields of :class:`CalibrationConfig` (ranges:
 :data:`jaxslide.ranges.CALIBRATION`), with optional ``[sensor]`` and ``[geometry]`` tables
 that override fields of the bumper's :class:`~jaxslide.model.params.BumperSensor` and
-:class:`~jaxslide.geometry.BumperGeometry`. What the generator does with them:
-:mod:`jaxslide.estimation.calibration`.
+:class:`~jaxslide.geometry.BumperGeometry`. ``source`` picks the model of the on-board sensor
+(:data:`SOURCES`). What the generator does with them: :mod:`jaxslide.estimation.calibration`.
 """
 
 from __future__ import annotations
@@ -19,11 +19,22 @@ from jaxslide.estimation.dataset import SAMPLE_RATE
 from jaxslide.geometry import BumperGeometry
 from jaxslide.model.params import BumperSensor, PlantParams
 from jaxslide.ranges import CALIBRATION, CALIBRATION_LENGTHS, GEOMETRY, SENSOR
-from jaxslide.validate import (ConfigError, check_choices, check_entries, check_fields,
-                               check_number, check_unknown)
+from jaxslide.validate import (ConfigError, check_choice, check_choices, check_entries,
+                               check_fields, check_number, check_unknown)
 
+#: Rate of the calibration recording [Hz] (decimated to the dataset's 200 Hz).
+GENERATION_RATE = 400.0
 #: Force profile types of a recording (see :mod:`jaxslide.estimation.calibration`).
 PROFILES = ("slow", "fast", "impulse", "pull")
+#: Models of the on-board reading: ``planar`` the planar sensor model (bypass, first-order lag,
+#: cross-talk, noise: :mod:`jaxslide.model.planar`); ``mujoco`` the MJX backend's shell on its
+#: compliant mount, read by MuJoCo's F/T sensor (:mod:`jaxslide.model.mjx_backend`).
+SOURCES = ("planar", "mujoco")
+#: Largest ω dt of the mount (ω = √(k / m_shell), dt = 1 / (400 Hz × lag_substeps)) for the
+#: ``mujoco`` source: the spring is explicit in MuJoCo's Euler step, stable for ω dt < 2;
+#: below 1 the step's frequency error 2 arcsin(ω dt / 2) / (ω dt) - 1 stays under 5 %. The
+#: defaults give 0.29 (0.9 kg, 4 sub-steps).
+MOUNT_STEP_LIMIT = 1.0
 #: Sub-tables of a calibration config: the dataclass each overrides and its ranges.
 SUB_TABLES = {"sensor": SENSOR, "geometry": GEOMETRY}
 
@@ -45,7 +56,9 @@ class CalibrationConfig:
     tangential_ratio: largest |f_t / f_n| [-]
     reference_force_noise, reference_moment_noise: the reference sensor's white noise std
         [N], [N·m] (0: exact)
-    lag_substeps: backward-Euler sub-steps of the sensor lag per 400 Hz sample
+    lag_substeps: sub-steps per 400 Hz sample: of the sensor lag's backward Euler
+        (``planar``), or of MJX's physics (``mujoco``; 4: 1.6 kHz)
+    source: the model of the on-board reading, one of :data:`SOURCES`
     sensor, geometry: the bumper sensor and geometry (default: ``PlantParams()``'s)
     """
 
@@ -65,6 +78,7 @@ class CalibrationConfig:
     reference_force_noise: float = 0.0
     reference_moment_noise: float = 0.0
     lag_substeps: int = 4
+    source: str = "planar"
     sensor: BumperSensor = PlantParams().sensor
     geometry: BumperGeometry = PlantParams().geometry
 
@@ -80,8 +94,11 @@ class CalibrationConfig:
         check_choices(sec, "profiles", self.profiles, PROFILES)
         if len(set(self.profiles)) != len(self.profiles):
             raise ConfigError(f"{sec}.profiles = {list(self.profiles)} lists a profile twice")
+        check_choice(sec, "source", self.source, SOURCES)
         _check_sensor(f"{sec}.sensor", self.sensor)
         check_fields(f"{sec}.geometry", self.geometry, GEOMETRY)
+        if self.source == "mujoco":
+            _check_mount_step(sec, self.sensor, self.lag_substeps)
         per_profile = self.angle_count * len(self.heights) * self.repetitions
         if per_profile < 2:
             raise ConfigError(f"{sec}: angle_count × len(heights) × repetitions = {per_profile} "
@@ -100,6 +117,22 @@ def _check_sensor(section: str, sensor: BumperSensor) -> None:
     if worst >= 1.0:
         raise ConfigError(f"{section}: bypass_base + bypass_side + bypass_stiffening = {worst} "
                           f"must stay below 1 (the sensor must see part of every force)")
+
+
+def _check_mount_step(section: str, sensor: BumperSensor, substeps: int) -> None:
+    """The ``mujoco`` source's physics step must resolve the shell on its mount."""
+    from jaxslide.model.mjx_backend import MOUNT_STIFFNESS  # imports MuJoCo: only when used
+
+    dt = 1.0 / (GENERATION_RATE * substeps)
+    if sensor.shell_mass <= 0.0:
+        raise ConfigError(f"{section}.sensor.shell_mass = {sensor.shell_mass}: source = "
+                          f"'mujoco' needs a shell of positive mass on its mount")
+    omega_dt = math.sqrt(MOUNT_STIFFNESS / sensor.shell_mass) * dt
+    if omega_dt >= MOUNT_STEP_LIMIT:
+        raise ConfigError(
+            f"{section}: source = 'mujoco' with sensor.shell_mass = {sensor.shell_mass} kg and "
+            f"lag_substeps = {substeps}: the mount's ω dt = {omega_dt:.3g} must stay below "
+            f"{MOUNT_STEP_LIMIT} (raise lag_substeps or the shell mass)")
 
 
 _TUPLE_FIELDS = ("heights", "profiles", "impulse_magnitudes")

@@ -1,4 +1,4 @@
-"""Calibration data from the simulator's own bumper model: the paper's procedure (SPEC §8).
+"""Calibration data from the simulator's own bumper models: the paper's procedure (SPEC §8).
 
 A known force is pushed (or pulled) through a reference F/T sensor onto the bumper at a grid
 of points: ``angle_count`` contact angles γ evenly spread over ±``angle_half_width`` (default
@@ -25,17 +25,30 @@ random ratio at 0.05–0.5 Hz spanning ±``tangential_ratio`` (0.3), so that M_z
 
 Both sensors see the same contact. The reference sensor reads the rigid wrench
 ``contact_wrench(γ, f_n, f_t)`` (SPEC §2; no bypass, no lag, optionally its own white noise
-``reference_force_noise`` / ``reference_moment_noise``, default 0). The on-board sensor reads
-exactly what the simulator's sensor reads (:mod:`jaxslide.model.planar`, the same functions):
-the force is generated at 400 Hz, passes :func:`~jaxslide.model.planar.bumper_transmission`
-(location- and force-dependent bypass), the lag :func:`~jaxslide.model.planar.sensor_lag`
-(integrated in ``lag_substeps`` backward-Euler sub-steps per 400 Hz period, the input
-linearly interpolated between samples; 4 sub-steps: 1.6 kHz, finer than the simulator's
-physics), and :func:`~jaxslide.model.planar.sensor_output` (cross-talk, the lever-arm
-moments of the contact height, the sensor's white noise). The offset is calibrated away at
-start (SPEC §6), so it is left out. Both are then decimated to 200 Hz by keeping every second
-sample (the samples at t = 0, 10 ms, …; no anti-alias filter, as a plain decimation of the
-recording; the noise is drawn at 200 Hz directly).
+``reference_force_noise`` / ``reference_moment_noise``, default 0). The on-board sensor's model
+is the config's ``source``:
+
+- ``planar`` (default): exactly what the planar simulator's sensor reads
+  (:mod:`jaxslide.model.planar`, the same functions): the force is generated at 400 Hz, passes
+  :func:`~jaxslide.model.planar.bumper_transmission` (location- and force-dependent bypass),
+  the lag :func:`~jaxslide.model.planar.sensor_lag` (integrated in ``lag_substeps``
+  backward-Euler sub-steps per 400 Hz period, the input linearly interpolated between
+  samples; 4 sub-steps: 1.6 kHz, finer than the simulator's physics), and
+  :func:`~jaxslide.model.planar.sensor_output` (cross-talk, the lever-arm moments of the
+  contact height, the sensor's white noise) — :func:`on_board_reading`;
+- ``mujoco``: what the MJX backend's sensor reads (:mod:`jaxslide.model.mjx_backend`): the
+  robot's MJCF with the base held still, the contact's share through the shell
+  (:func:`~jaxslide.model.mjx_backend.shell_wrench`, the same bypass) applied to the shell on
+  its compliant mount, MJX stepping ``lag_substeps`` times per 400 Hz sample, MuJoCo's F/T
+  sensor less the padding's damping, then the same cross-talk and noise —
+  :func:`mount_reading`. The profiles, grid, random streams, noise draws and reference wrench
+  are the planar source's, so the two differ only in the on-board reading: the mount is a
+  mass-spring-damper (its mean delay is the same τ; they differ by (m_shell / k + τ dt) d²/dt²
+  of the force) and its lever-arm moments M_x, M_y are instantaneous constraint moments.
+
+The offset is calibrated away at start (SPEC §6), so it is left out. Both are then decimated
+to 200 Hz by keeping every second sample (the samples at t = 0, 10 ms, …; no anti-alias
+filter, as a plain decimation of the recording; the noise is drawn at 200 Hz directly).
 
 Splits: the training recordings are split 9:1 (``validation_fraction``) into ``train`` and
 ``validation`` by recording (never inside one), stratified by profile, seeded. The test sets
@@ -56,28 +69,35 @@ Run ``jaxslide estimator generate --config configs/calibration.toml --out DIR``;
 
 from __future__ import annotations
 
+import contextlib
 import functools
+import io
 import json
 import math
 from pathlib import Path
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-# load_calibration_config and calibration_config_from_dict are imported for the callers
-# that use them from here (jaxslide/cli.py, tests/test_calibration.py).
-from jaxslide.config.calibration import (PROFILES, CalibrationConfig,  # noqa: F401
-                                         calibration_config_from_dict, config_to_dict,
-                                         load_calibration_config)
+# load_calibration_config, calibration_config_from_dict and SOURCES are imported for the
+# callers that use them from here (jaxslide/cli.py, tests/test_calibration.py, benchmarks).
+from jaxslide.config.calibration import (GENERATION_RATE, PROFILES, SOURCES,  # noqa: F401
+                                         CalibrationConfig, calibration_config_from_dict,
+                                         config_to_dict, load_calibration_config)
 from jaxslide.geometry import BumperGeometry, contact_wrench
 from jaxslide.estimation.dataset import (DATASET_FORMAT, DATASET_VERSION, SAMPLE_RATE,
                                          CalibrationData, save_dataset)
-from jaxslide.model.params import BumperSensor
+from jaxslide.model import mjx_backend, planar
+from jaxslide.model.params import BumperSensor, PlantParams
 from jaxslide.model.planar import bumper_transmission, sensor_lag, sensor_output
 
-#: Rate of the calibration recording [Hz]; decimated by :data:`DECIMATION` to 200 Hz.
-GENERATION_RATE = 400.0
+with contextlib.redirect_stdout(io.StringIO()):  # mjx prints that its optional warp is absent
+    import mujoco
+    from mujoco import mjx
+
+#: GENERATION_RATE (400 Hz, from the config module) is decimated by this to 200 Hz.
 DECIMATION = 2
 #: Zero force at the start of every recording [s] (the runtime calibrates the offset then).
 REST_TIME = 0.1
@@ -198,6 +218,148 @@ def on_board_reading(sensor: BumperSensor, geometry: BumperGeometry, angle, heig
                          height[:, None], jnp.zeros(6, dtype), noise)
 
 
+#: Mass [kg] and every principal inertia [kg·m²] of the base for the ``mujoco`` source: the
+#: rig holds the robot still. Against 300 N and ~150 N·m about the axle the base accelerates
+#: by < 3e-7 m/s² and 1.5e-7 rad/s², over a 20 s recording < 6e-5 m and 3e-5 rad: the sensor's
+#: axes turn with the base by that, < 0.01 N on 300 N, far below its 0.5 N noise.
+HELD_BASE_MASS = 1e9
+#: Recordings per compiled ``mujoco`` call (bounds memory: each array is chunk × samples; the
+#: default grid's 36 points make one chunk of a test set and three of a training profile).
+MOUNT_CHUNK = 36
+#: Body index of the base and of the shell in :func:`jaxslide.model.mjx_backend.qolo_mjcf`'s
+#: model (world 0), and its sizes without pedestrians.
+_BASE_BODY, _SHELL_BODY, _BODIES = 1, 2, 3
+
+
+class _NoPedestrians(NamedTuple):
+    """The scenario fields :func:`~jaxslide.model.mjx_backend.with_plant` reads, of a model
+    without pedestrians."""
+
+    ped_mass: jnp.ndarray
+
+
+@functools.lru_cache(maxsize=8)
+def _mount_reader(sensor: BumperSensor, geometry: BumperGeometry, substeps: int,
+                  decimation: int, x64: bool):
+    """The jitted ``mujoco`` reading of one chunk for this sensor, geometry and step (the MJX
+    model is built here, concretely, and closed over: MJX needs its static fields concrete).
+    The base is held by :data:`HELD_BASE_MASS` rather than a weld: the generated MJCF is the
+    backend's own, unchanged, and its sensor path (the mount's joints to the base) is exactly
+    the simulator's."""
+    del x64  # part of the cache key: the model's float precision follows it
+    plant = PlantParams(sensor=sensor, geometry=geometry)
+    dt = 1.0 / (GENERATION_RATE * substeps)
+    with jax.ensure_compile_time_eval():
+        c_model = mujoco.MjModel.from_xml_string(mjx_backend.qolo_mjcf(0, dt, plant))
+        model = mjx_backend.with_plant(mjx.put_model(c_model), plant,
+                                       _NoPedestrians(ped_mass=jnp.zeros(0)))
+        model = model.replace(
+            body_mass=model.body_mass.at[_BASE_BODY].set(HELD_BASE_MASS),
+            body_inertia=model.body_inertia.at[_BASE_BODY].set(HELD_BASE_MASS))
+        start = mjx.make_data(model)
+
+    def contact(angle, normal_force, friction_force):
+        """The planar ContactInfo of one contact at γ on the held robot (heading 0, R = W)."""
+        s, c = jnp.sin(angle), jnp.cos(angle)
+        one = lambda x: jnp.reshape(x, (1,))  # noqa: E731
+        force = -normal_force * jnp.stack([c, s]) + friction_force * jnp.stack([-s, c])
+        return planar.ContactInfo(
+            normal_force=one(normal_force), friction_force=one(friction_force),
+            angle=one(angle), penetration=jnp.zeros(1, force.dtype),
+            on_arc=jnp.ones(1, force.dtype), force_world=force[None],
+            point_robot=jnp.stack([geometry.offset + geometry.radius * c,
+                                   geometry.radius * s])[None])
+
+    def recording(angle, height, normal_force, friction_force):
+        """(T, 6) → (⌈T / decimation⌉, 6) the sensor path's wrench of one recording."""
+        held = plant.replace(sensor=plant.sensor.replace(contact_height=height))
+        shell = jax.vmap(lambda fn, ft: mjx_backend.shell_wrench(
+            held, contact(angle, fn, ft), 0.0))(normal_force, friction_force)  # (T, 6) W
+
+        def applied(data, wrench):
+            xfrc = jnp.zeros((_BODIES, 6), wrench.dtype).at[_SHELL_BODY].set(wrench)
+            return mjx.forward(model, data.replace(xfrc_applied=xfrc))
+
+        def period(data, inputs):
+            # Sub-step 0 starts at the sample: its forward pass (with the sample's force) is the
+            # reading; mjx.sensor_acc touches only the sensors, so the others skip it.
+            previous, current = inputs
+            data = mjx.sensor_acc(model, applied(data, previous))
+            wrench = mjx_backend.sensor_wrench(held, data.qpos, data.qvel, data.sensordata)
+            data = mjx.euler(model, data)
+
+            def sub(data, fraction):
+                between = previous + fraction * (current - previous)
+                return mjx.euler(model, applied(data, between)), None
+
+            fractions = jnp.arange(1, substeps, dtype=shell.dtype) / substeps
+            data, _ = jax.lax.scan(sub, data, fractions)
+            return data, wrench
+
+        # The last period's end is never read: its force is held at the last sample.
+        upcoming = jnp.concatenate([shell[1:], shell[-1:]])
+        _, wrench = jax.lax.scan(period, start, (shell, upcoming))
+        return wrench[::decimation]
+
+    @jax.jit
+    def read(angle, height, normal_force, friction_force, noise):
+        wrench = jax.vmap(recording)(angle, height, normal_force, friction_force)
+        sampled = normal_force[:, ::decimation]
+        return (wrench + planar.crosstalk(sensor, geometry, sampled)
+                + planar.noise_scale(sensor) * noise).astype(normal_force.dtype)
+
+    return read
+
+
+def mount_reading(sensor: BumperSensor, geometry: BumperGeometry, angle, height, normal_force,
+                  friction_force, noise, *, substeps: int = 4, decimation: int = DECIMATION,
+                  chunk: int | None = None) -> np.ndarray:
+    """The on-board F/T reading of recordings at 400 Hz from the MJX backend's model: the
+    ``mujoco`` source, the counterpart of :func:`on_board_reading` (same arguments and shapes).
+
+    angle γ, height h: (S,) [rad], [m];  normal_force f_n, friction_force f_t: (S, T) at
+    400 Hz [N], starting at rest;  noise: (S, ⌈T / decimation⌉, 6) standard-normal draws
+    → (S, ⌈T / decimation⌉, 6) reading (offset-free) at samples 0, decimation, … (NumPy).
+
+    Each recording is :func:`jaxslide.model.mjx_backend.qolo_mjcf` (no pedestrians, the
+    sensor's and geometry's values; the mount's damping τ k from ``sensor.lag`` through
+    :func:`~jaxslide.model.mjx_backend.with_plant`) with the base held
+    (:data:`HELD_BASE_MASS`), at rest at the origin, heading 0. The contact (γ, f_n, f_t) at
+    height h (``sensor.contact_height = h``) puts
+    :func:`~jaxslide.model.mjx_backend.shell_wrench` on the shell; MJX steps ``substeps``
+    times per 400 Hz sample (``mjx.forward``, ``mjx.euler``, as
+    :func:`jaxslide.model.mjx_backend.step`), each sub-step's wrench linearly interpolated
+    between the samples at its start (MuJoCo's forces are explicit). The reading at a sample
+    is :func:`~jaxslide.model.mjx_backend.sensor_wrench` of that sample's forward pass (with
+    ``mjx.sensor_acc``), plus the cross-talk of the sample's f_n and the noise, as
+    :func:`~jaxslide.model.mjx_backend.sensor_reading` (no offset).
+
+    Recordings are run ``chunk`` at a time (default ``min(S, MOUNT_CHUNK)``; the last chunk is
+    padded with zero-force recordings, so every call has one compiled shape); a recording's
+    reading does not depend on the others in its chunk.
+    """
+    count = int(np.shape(normal_force)[0])
+    chunk = min(count, MOUNT_CHUNK) if chunk is None else int(chunk)
+    read = _mount_reader(sensor, geometry, int(substeps), int(decimation),
+                         bool(jax.config.jax_enable_x64))
+    arrays = [np.asarray(x) for x in (angle, height, normal_force, friction_force, noise)]
+    out = []
+    for first in range(0, count, chunk):
+        part = [x[first:first + chunk] for x in arrays]
+        pad = chunk - part[0].shape[0]
+        if pad:
+            part = [np.concatenate([x, np.zeros((pad,) + x.shape[1:], x.dtype)]) for x in part]
+        out.append(np.asarray(read(*map(jnp.asarray, part)))[:chunk - pad])
+    return np.concatenate(out)
+
+
+def _mount_chunk(config: CalibrationConfig) -> int:
+    """Recordings per ``mujoco`` call for a config: one size for every profile and split (one
+    compilation), whatever profiles are configured."""
+    grid = config.angle_count * len(config.heights)
+    return min(MOUNT_CHUNK, grid * max(config.repetitions, config.test_repetitions))
+
+
 def _recordings(config: CalibrationConfig, stream: int, profile: str, repetitions: int):
     """Applied and measured arrays of every grid point × repetition of one profile type."""
     pid = PROFILES.index(profile)
@@ -213,9 +375,14 @@ def _recordings(config: CalibrationConfig, stream: int, profile: str, repetition
     angle = angles[a_idx].astype(np.float32)
     height = heights[h_idx].astype(np.float32)
     normal, friction = normal.astype(np.float32), friction.astype(np.float32)
-    measured = on_board_reading(config.sensor, config.geometry, jnp.asarray(angle),
-                                jnp.asarray(height), jnp.asarray(normal), jnp.asarray(friction),
-                                jnp.asarray(noise), substeps=config.lag_substeps)
+    if config.source == "mujoco":
+        measured = mount_reading(config.sensor, config.geometry, angle, height, normal, friction,
+                                 noise, substeps=config.lag_substeps, chunk=_mount_chunk(config))
+    else:
+        measured = on_board_reading(config.sensor, config.geometry, jnp.asarray(angle),
+                                    jnp.asarray(height), jnp.asarray(normal),
+                                    jnp.asarray(friction), jnp.asarray(noise),
+                                    substeps=config.lag_substeps)
     applied = contact_wrench(jnp.asarray(angle)[:, None], normal[:, ::DECIMATION],
                              friction[:, ::DECIMATION], config.geometry)
     applied = np.array(applied, np.float32)
@@ -262,7 +429,8 @@ def generate_calibration(config: CalibrationConfig = CalibrationConfig()
 
 
 FORMAT_DESCRIPTION = (
-    "jaxslide calibration data (SPEC §8), generated from the simulator's bumper model. One .npz "
+    "jaxslide calibration data (SPEC §8), generated from the simulator's bumper model (the "
+    "config's source: planar = the planar sensor model, mujoco = the MJX model's mount). One .npz "
     "per split (train, validation, test_<profile>), keys: format, version, metadata (JSON), "
     "measured (N, 6) float32 raw on-board F/T reading (Fx, Fy, Fz, Mx, My, Mz) in frame S, "
     "offset removed [N, N·m]; applied (N, 3) float32 reference-sensor (Fx, Fy, Mz) in S "
