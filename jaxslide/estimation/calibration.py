@@ -69,9 +69,7 @@ Run ``jaxslide estimator generate --config configs/calibration.toml --out DIR``;
 
 from __future__ import annotations
 
-import contextlib
 import functools
-import io
 import json
 import math
 from pathlib import Path
@@ -89,13 +87,9 @@ from jaxslide.config.calibration import (GENERATION_RATE, PROFILES, SOURCES,  # 
 from jaxslide.geometry import BumperGeometry, contact_wrench
 from jaxslide.estimation.dataset import (DATASET_FORMAT, DATASET_VERSION, SAMPLE_RATE,
                                          CalibrationData, save_dataset)
-from jaxslide.model import mjx_backend, planar
+from jaxslide.model import planar
 from jaxslide.model.params import BumperSensor, PlantParams
 from jaxslide.model.planar import bumper_transmission, sensor_lag, sensor_output
-
-with contextlib.redirect_stdout(io.StringIO()):  # mjx prints that its optional warp is absent
-    import mujoco
-    from mujoco import mjx
 
 #: GENERATION_RATE (400 Hz, from the config module) is decimated by this to 200 Hz.
 DECIMATION = 2
@@ -247,6 +241,10 @@ def _mount_reader(sensor: BumperSensor, geometry: BumperGeometry, substeps: int,
     backend's own, unchanged, and its sensor path (the mount's joints to the base) is exactly
     the simulator's."""
     del x64  # part of the cache key: the model's float precision follows it
+    # MuJoCo is imported only by the mujoco source (as the mjx backend is: stages.LAZY_BACKENDS).
+    from jaxslide.model import mjx_backend
+    mujoco, mjx = mjx_backend.mujoco, mjx_backend.mjx
+
     plant = PlantParams(sensor=sensor, geometry=geometry)
     dt = 1.0 / (GENERATION_RATE * substeps)
     with jax.ensure_compile_time_eval():
