@@ -243,14 +243,17 @@ def _mount_reader(sensor: BumperSensor, geometry: BumperGeometry, substeps: int,
     del x64  # part of the cache key: the model's float precision follows it
     # MuJoCo is imported only by the mujoco source (as the mjx backend is: stages.LAZY_BACKENDS).
     from jaxslide.model import mjx_backend
-    mujoco, mjx = mjx_backend.mujoco, mjx_backend.mjx
+    mjx = mjx_backend.mjx
 
     plant = PlantParams(sensor=sensor, geometry=geometry)
     dt = 1.0 / (GENERATION_RATE * substeps)
     with jax.ensure_compile_time_eval():
-        c_model = mujoco.MjModel.from_xml_string(mjx_backend.qolo_mjcf(0, dt, plant))
+        robot = mjx_backend.Robot(xml=mjx_backend.qolo_robot_mjcf(plant),
+                                  source="Qolo (generated, calibration)")
+        c_model = mjx_backend.compile_model(0, dt, robot)
         model = mjx_backend.with_plant(mjx.put_model(c_model), plant,
-                                       _NoPedestrians(ped_mass=jnp.zeros(0)))
+                                       _NoPedestrians(ped_mass=jnp.zeros(0)),
+                                       mjx_backend.robot_layout(robot))
         model = model.replace(
             body_mass=model.body_mass.at[_BASE_BODY].set(HELD_BASE_MASS),
             body_inertia=model.body_inertia.at[_BASE_BODY].set(HELD_BASE_MASS))
@@ -283,7 +286,8 @@ def _mount_reader(sensor: BumperSensor, geometry: BumperGeometry, substeps: int,
             # reading; mjx.sensor_acc touches only the sensors, so the others skip it.
             previous, current = inputs
             data = mjx.sensor_acc(model, applied(data, previous))
-            wrench = mjx_backend.sensor_wrench(held, data.qpos, data.qvel, data.sensordata)
+            wrench = mjx_backend.sensor_wrench(held, data.qpos, data.qvel, data.sensordata,
+                                               robot)
             data = mjx.euler(model, data)
 
             def sub(data, fraction):
