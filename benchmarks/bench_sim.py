@@ -1,26 +1,48 @@
 """Simulator throughput benchmark: batched forward and gradient vs a per-scenario Python loop.
 
-Measures, for each batch size, the throughput of ``simulate`` (forward, metrics only) and of
+Measures, for each physics backend (``--backend planar,mjx``, default ``planar``) and each
+batch size, the throughput of ``simulate`` (forward, metrics only) and of
 ``jax.value_and_grad`` of a tuning loss with respect to the sliding-DS gains, in
-*scenario-control-steps per second* (batch × horizon steps / wall time), together with the
-JIT compile time of each and the peak memory. In the same run it times the baseline a user
-without batching would write: a jitted single-scenario rollout called once per scenario in a
-Python loop.
+*scenario-control-steps per second* (batch × horizon control periods / wall time; one control
+period is 5 ms of one scenario, ``--substeps`` physics sub-steps), together with the JIT compile
+time of each and the peak memory. In the same run it times the baseline a user without
+batching would write: for the planar backend a jitted single-scenario rollout called once per
+scenario in a Python loop; for MuJoCo (``--c-baseline``, on by default when ``mjx`` is
+benchmarked) MuJoCo's C engine stepping the same model over the same scenarios one at a time,
+in two rows:
+
+- ``mujoco_plant_step``: :class:`jaxslide.model.mujoco_c.MujocoPlant` ``.step`` per physics
+  sub-step (the same applied forces from a jitted JAX call, then ``mj_forward``, the sensor
+  path, ``mj_Euler``), physics only: the wheel command held at the scenario's nominal speed
+  (v, ω) = (v_nominal, 0), no estimator or controller;
+- ``mj_step_frozen``: the engine's own bound, ``mujoco.mj_step(model, data, nstep)`` of the
+  same model with the applied forces frozen at those of the first sub-step.
+
+Both are reported in physics sub-steps per second and, converted with ``--substeps``
+sub-steps per control period, in the same scenario-control-steps per second as the batched
+rows; the report's ``ratios`` divide the batched rows by them (and MJX by planar).
 
     python benchmarks/bench_sim.py                       # batches 1, 64, 1024, 4096; 2 s
     python benchmarks/bench_sim.py --json results/bench_sim.json
     python benchmarks/bench_sim.py --quick               # smoke run: batches 1, 64; 0.5 s
     python benchmarks/bench_sim.py --devices 2           # each batch split over 2 devices
+    python benchmarks/bench_sim.py --backend planar,mjx --batches 256,1024 --horizon 1
 
 Timing: each function is compiled ahead of time (``lower().compile()``, timed as the compile
-time), called once to warm up, then called ``--repeats`` times with
-``jax.block_until_ready``; the median is reported. Peak memory is the device allocator's
-``peak_bytes_in_use`` where the backend reports it (GPU), else the process's peak resident
-set size (CPU); both are peaks of the whole process so far, so with batches in increasing
-order each row is dominated by its own batch. The compiled executable's own temporary
-buffer size (``memory_analysis``) is reported beside it where available.
+time), called ``--warmup`` times (default once) to warm up, then called ``--repeats`` times
+with ``jax.block_until_ready``; the median is reported. A warm-up call that takes longer than
+``--long-call`` seconds (default 10; the MJX gradient on a CPU) is itself the one timed sample
+of that point (its first-call overhead is negligible against it), so that such points cost
+one call, not 1 + repeats. Peak memory is the device allocator's ``peak_bytes_in_use`` where
+the backend reports it (GPU), else the process's peak resident set size (CPU); both are peaks
+of the whole process so far, so with batches in increasing order each row is dominated by its
+own batch (a later backend's rows include the earlier backends' peaks). The compiled
+executable's own temporary buffer size (``memory_analysis``) is reported beside it where
+available. The C rows' JAX calls run on the host CPU device (on a GPU machine too: a jitted
+call per sub-step on the GPU would time the transfers, not the engine).
 
-Only numpy and jax are needed.
+The planar backend needs only numpy and jax; ``mjx`` and the C rows need ``mujoco`` and
+``mujoco-mjx``.
 """
 
 from __future__ import annotations
@@ -58,6 +80,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from jaxslide import stages  # noqa: E402
 from jaxslide.control.sliding_ds import ControllerParams  # noqa: E402
 from jaxslide.model.scenarios import ScenarioConfig, generate_scenarios  # noqa: E402
 from jaxslide.sharding import batch_mesh, shard_scenarios  # noqa: E402
@@ -65,6 +88,14 @@ from jaxslide.simulate import SimConfig, SimParams, rollout, simulate  # noqa: E
 
 DEFAULT_BATCHES = (1, 64, 1024, 4096)
 QUICK_BATCHES = (1, 64)
+#: Backend benchmarked when ``--backend`` is not given (the report's schema is then the one of
+#: the planar-only benchmark: its ``results`` and ``baseline`` at the top level).
+DEFAULT_BACKENDS = ("planar",)
+#: The C rows' scenarios and horizon [s] (``--c-count``, ``--c-horizon``): seconds of wall time.
+C_COUNT, C_HORIZON = 8, 0.5
+QUICK_C_COUNT, QUICK_C_HORIZON = 2, 0.1
+#: A warm-up call longer than this [s] is the point's one timed sample (``--long-call``).
+LONG_CALL_S = 10.0
 
 
 # ---------------------------------------------------------------------------------------
@@ -99,6 +130,29 @@ def versions() -> dict:
         "jaxlib": getattr(jaxlib, "__version__", "unknown"),
         "numpy": np.__version__,
     }
+
+
+def mujoco_versions() -> dict:
+    """The MuJoCo packages' versions (for reports with the ``mjx`` backend or the C rows)."""
+    from importlib import metadata
+
+    from jaxslide.model import mjx_backend
+
+    out = {"mujoco": mjx_backend.mujoco.__version__}
+    try:
+        out["mujoco_mjx"] = metadata.version("mujoco-mjx")
+    except metadata.PackageNotFoundError:
+        out["mujoco_mjx"] = "unknown"
+    return out
+
+
+def load_average():
+    """(1, 5, 15)-minute load averages of the host, None where the OS has none: on a shared
+    machine they say how many cores the benchmark really had."""
+    try:
+        return list(os.getloadavg())
+    except (AttributeError, OSError):
+        return None
 
 
 def write_json(path, report: dict, indent: int = 2) -> Path:
@@ -152,16 +206,28 @@ def compile_timed(fn, *args):
     return compiled, time.perf_counter() - t0
 
 
-def time_call(fn, *args, repeats: int, warmup: int = 1) -> float:
-    """Median wall time [s] of ``fn(*args)`` after ``warmup`` calls."""
+def time_samples(fn, *args, repeats: int, warmup: int = 1,
+                 long_call: float = float("inf")) -> list[float]:
+    """Wall times [s] of the timed calls of ``fn(*args)``: ``warmup`` untimed calls, then
+    ``repeats`` timed ones; a warm-up call longer than ``long_call`` [s] is kept as the one
+    sample instead (a call that long has no first-call overhead worth a second call)."""
     for _ in range(warmup):
+        t0 = time.perf_counter()
         jax.block_until_ready(fn(*args))
+        t = time.perf_counter() - t0
+        if t > long_call:
+            return [t]
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
         jax.block_until_ready(fn(*args))
         times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+    return times
+
+
+def time_call(fn, *args, repeats: int, warmup: int = 1) -> float:
+    """Median wall time [s] of ``fn(*args)`` after ``warmup`` calls."""
+    return statistics.median(time_samples(fn, *args, repeats=repeats, warmup=warmup))
 
 
 # ---------------------------------------------------------------------------------------
@@ -195,45 +261,55 @@ def make_workloads(config: SimConfig, grad_config: SimConfig, forward_mode: str)
     return fwd_params, grad_params, forward, gradient, single
 
 
-def run(args) -> dict:
-    config = SimConfig(horizon=args.horizon, substeps=args.substeps,
-                       latency_steps=args.latency)
-    grad_config = SimConfig(horizon=args.horizon, substeps=args.substeps,
-                            latency_steps=args.latency, remat=args.remat)
+def sim_configs(args, backend: str):
+    """The forward and the gradient :class:`SimConfig` of ``backend``."""
+    common = dict(horizon=args.horizon, substeps=args.substeps, latency_steps=args.latency,
+                  backend=backend)
+    return SimConfig(**common), SimConfig(**common, remat=args.remat)
+
+
+def bench_backend(args, backend: str, scen_all) -> dict:
+    """The batched rows of one backend (and, for planar, the Python-loop baseline): a dict with
+    ``results`` (one row per batch), ``largest_batch`` and, for planar, ``baseline``,
+    ``baseline_steps_per_s`` and ``speedup_vs_baseline``."""
+    config, grad_config = sim_configs(args, backend)
     n_steps = config.steps(ControllerParams().time_step)
-    batches = sorted(set(args.batches))
-    scen_all = generate_scenarios(ScenarioConfig(count=max(max(batches), args.baseline_count),
-                                                 seed=args.seed))
     fwd_params, grad_params, forward, gradient, single = make_workloads(
         config, grad_config, args.forward_mode)
     sliding = grad_params.controller.sliding
+    timing = dict(repeats=args.repeats, warmup=args.warmup, long_call=args.long_call)
 
     results = []
-    for b in batches:
+    for b in sorted(set(args.batches)):
         scen = jax.block_until_ready(shard_scenarios(scen_all.take(slice(0, b)), args.mesh))
         row = {"batch": b}
         compiled, row["compile_s"] = compile_timed(forward, fwd_params, scen)
         row["forward_temp_mb"] = temp_memory_mb(compiled)
-        t = time_call(compiled, fwd_params, scen, repeats=args.repeats)
-        row["forward_s"] = t
+        samples = time_samples(compiled, fwd_params, scen, **timing)
+        row["forward_s"] = t = statistics.median(samples)
+        row["forward_timed_calls"] = len(samples)
         row["forward_steps_per_s"] = b * n_steps / t
         del compiled
         if not args.no_grad:
             compiled, row["grad_compile_s"] = compile_timed(gradient, sliding, grad_params, scen)
             row["grad_temp_mb"] = temp_memory_mb(compiled)
-            t = time_call(compiled, sliding, grad_params, scen, repeats=args.repeats)
-            row["grad_s"] = t
+            samples = time_samples(compiled, sliding, grad_params, scen, **timing)
+            row["grad_s"] = t = statistics.median(samples)
+            row["grad_timed_calls"] = len(samples)
             row["grad_steps_per_s"] = b * n_steps / t
             value, grads = compiled(sliding, grad_params, scen)
             row["grad_finite"] = bool(np.isfinite(float(value)) and all(
                 np.all(np.isfinite(np.asarray(g))) for g in jax.tree_util.tree_leaves(grads)))
             del compiled
         else:
-            row.update(grad_compile_s=None, grad_temp_mb=None, grad_s=None,
+            row.update(grad_compile_s=None, grad_temp_mb=None, grad_s=None, grad_timed_calls=0,
                        grad_steps_per_s=None, grad_finite=None)
         row["peak_memory_mb"] = peak_memory_mb()
         results.append(row)
         _print_row(row)
+    out = {"results": results, "largest_batch": results[-1]["batch"]}
+    if backend != "planar":
+        return out
 
     # Baseline: one jitted single-scenario rollout per scenario, in a Python loop.
     nb = args.baseline_count
@@ -253,14 +329,163 @@ def run(args) -> dict:
         times.append(time.perf_counter() - t0)
     base_t = statistics.median(times)
     baseline = nb * n_steps / base_t
-    largest = results[-1]
+    out.update(
+        baseline={
+            "description": "jitted single-scenario rollout called per scenario in a Python loop",
+            "scenarios": nb,
+            "compile_s": base_compile,
+            "seconds": base_t,
+            "per_scenario_ms": 1e3 * base_t / nb,
+        },
+        baseline_steps_per_s=baseline,
+        speedup_vs_baseline=results[-1]["forward_steps_per_s"] / baseline)
+    return out
+
+
+# ---------------------------------------------------------------------------------------
+# MuJoCo C, one scenario at a time
+
+
+def host_cpu_device():
+    """The host's CPU device for the C rows' JAX calls; the default device where the CPU
+    platform is not initialised (``JAX_PLATFORMS`` without ``cpu``)."""
+    try:
+        return jax.devices("cpu")[0]
+    except RuntimeError:
+        return jax.devices()[0]
+
+
+def c_baseline(args, scen_all) -> dict:
+    """MuJoCo C stepping the MJX backend's model over the first ``args.c_count`` scenarios of
+    ``scen_all``, one at a time, ``args.c_horizon`` seconds each, the wheel command held at
+    (nominal speed, 0): :class:`~jaxslide.model.mujoco_c.MujocoPlant` ``.step`` per sub-step,
+    and ``mj_step`` with the applied forces frozen at the first sub-step's. Model building
+    (per scenario) is timed apart from the stepping (``setup_s``); the first scenario is
+    stepped once untimed first (the JAX calls' compilation)."""
+    from jaxslide.model import mujoco_c
+
+    mujoco = mujoco_c.mujoco
+    dt_control = ControllerParams().time_step
+    dt = dt_control / args.substeps
+    control_steps = int(round(args.c_horizon / dt_control))
+    n_sub = control_steps * args.substeps
+    device = host_cpu_device()
+    count = args.c_count
+    with jax.default_device(device):
+        plant = jax.device_put(SimParams().plant, device)
+        scenarios = [jax.device_put(jax.tree_util.tree_map(lambda x, i=i: x[i], scen_all),
+                                    device) for i in range(count)]
+        commands = [np.array([float(s.nominal_speed), 0.0]) for s in scenarios]
+
+        t0 = time.perf_counter()
+        warm = mujoco_c.MujocoPlant(plant, scenarios[0], dt)
+        warm.step(commands[0])
+        warm.observe(np.zeros(6))
+        warm_s = time.perf_counter() - t0
+
+        def build():
+            t0 = time.perf_counter()
+            plants = [mujoco_c.MujocoPlant(plant, s, dt) for s in scenarios]
+            return plants, time.perf_counter() - t0
+
+        plants, setup = build()
+        t0 = time.perf_counter()
+        for p, command in zip(plants, commands):
+            for _ in range(n_sub):
+                p.step(command)
+        step_s = time.perf_counter() - t0
+        step_finite = all(np.all(np.isfinite(p.state())) for p in plants)
+
+        # The engine's bound: one step sets the applied forces (kept by MuJoCo between steps),
+        # then mj_step n_sub times inside the engine.
+        frozen, frozen_setup = build()
+        for p, command in zip(frozen, commands):
+            p.step(command)
+        t0 = time.perf_counter()
+        for p in frozen:
+            mujoco.mj_step(p.model, p.data, nstep=n_sub)
+        frozen_s = time.perf_counter() - t0
+        frozen_finite = all(np.all(np.isfinite(p.data.qpos)) and np.all(np.isfinite(p.data.qvel))
+                            for p in frozen)
+
+    def rates(seconds):
+        return {"seconds": seconds, "substeps_per_s": count * n_sub / seconds,
+                "steps_per_s": count * control_steps / seconds}
 
     return {
+        "description": "MuJoCo C stepping the MJX backend's model, one scenario at a time",
+        "scenarios": count,
+        "horizon": args.c_horizon,
+        "control_steps": control_steps,
+        "substeps": args.substeps,
+        "timestep": dt,
+        "command": "(nominal_speed, 0) held: physics only, no estimator or controller",
+        "unit": "steps_per_s: scenario-control-steps per second (substeps_per_s / substeps)",
+        "jax_device": f"{device.platform} ({device.device_kind})",
+        "first_step_s": warm_s,
+        "mujoco_plant_step": {
+            "description": "MujocoPlant.step per sub-step: jitted JAX applied forces, "
+                           "mj_forward, the sensor path (jitted JAX), mj_Euler",
+            "setup_s": setup, "finite": step_finite, **rates(step_s)},
+        "mj_step_frozen": {
+            "description": "mujoco.mj_step(model, data, nstep) with qfrc_applied/xfrc_applied "
+                           "frozen at the first sub-step's forces (the engine's own bound)",
+            "setup_s": frozen_setup, "finite": frozen_finite, **rates(frozen_s)},
+    }
+
+
+C_ROWS = ("mujoco_plant_step", "mj_step_frozen")
+
+
+def ratios(backends: dict, c_rows: dict | None) -> dict:
+    """Throughput ratios, per batch: each backend other than planar over planar (forward and
+    gradient), and each backend's forward over each C row (the C rows have no gradient)."""
+    out = {}
+    planar = {r["batch"]: r for r in backends.get("planar", {}).get("results", [])}
+    for name, bench in backends.items():
+        if name != "planar" and planar:
+            rows = []
+            for r in bench["results"]:
+                p = planar.get(r["batch"])
+                if p is None:
+                    continue
+                grad = (r["grad_steps_per_s"] / p["grad_steps_per_s"]
+                        if r["grad_steps_per_s"] and p["grad_steps_per_s"] else None)
+                rows.append({"batch": r["batch"],
+                             "forward": r["forward_steps_per_s"] / p["forward_steps_per_s"],
+                             "grad": grad})
+            out[f"{name}_over_planar"] = rows
+        if c_rows is not None:
+            out[f"{name}_over_c"] = [
+                {"batch": r["batch"], **{f"forward_over_{c}": r["forward_steps_per_s"]
+                                         / c_rows[c]["steps_per_s"] for c in C_ROWS}}
+                for r in bench["results"]]
+    return out
+
+
+# ---------------------------------------------------------------------------------------
+# Driver
+
+
+def run(args, scen_all) -> dict:
+    """Every backend's rows (:func:`bench_backend`) under the report's schema: the first
+    backend's ``results`` (and planar's baseline) at the top level as in the planar-only
+    benchmark, every backend's under ``backends``."""
+    config, grad_config = sim_configs(args, args.backend[0])
+    n_steps = config.steps(ControllerParams().time_step)
+    backends = {}
+    for name in args.backend:
+        print(f"backend {name}:", flush=True)
+        print(_HEADER, flush=True)
+        backends[name] = bench_backend(args, name, scen_all)
+    first = backends[args.backend[0]]
+    report = {
         "benchmark": "jaxslide.simulate",
         "unit": "scenario-control-steps per second",
         "device": device_info(),
         "versions": versions(),
         "config": {
+            "backends": list(args.backend),
             "horizon": config.horizon,
             "control_steps": n_steps,
             "control_rate_hz": 1.0 / ControllerParams().time_step,
@@ -269,27 +494,30 @@ def run(args) -> dict:
             "estimator": config.estimator,
             "forward_mode": args.forward_mode,
             "grad_mode": "smooth",
+            "grad_method": "reverse mode: jax.value_and_grad of the loss (every backend)",
             "grad_remat": grad_config.remat,
             "grad_wrt": "SimParams.controller.sliding",
             "loss": "mean((mean_force - F_n)^2/100 + peak_force/100 + transient_time)",
             "scenario_seed": args.seed,
             "repeats": args.repeats,
-            "timing": "median wall time after 1 warm-up call, jax.block_until_ready",
+            "warmup": args.warmup,
+            "long_call_s": args.long_call,
+            "timing": (f"median wall time of {args.repeats} calls after {args.warmup} warm-up "
+                       f"call(s), jax.block_until_ready; a warm-up call over "
+                       f"{args.long_call} s is the one sample"),
             "xla_flags": os.environ.get("XLA_FLAGS", ""),
         },
         "peak_memory_source": memory_source(),
-        "results": results,
-        "baseline": {
-            "description": "jitted single-scenario rollout called per scenario in a Python loop",
-            "scenarios": nb,
-            "compile_s": base_compile,
-            "seconds": base_t,
-            "per_scenario_ms": 1e3 * base_t / nb,
-        },
-        "baseline_steps_per_s": baseline,
-        "largest_batch": largest["batch"],
-        "speedup_vs_baseline": largest["forward_steps_per_s"] / baseline,
+        "results": first["results"],
+        "largest_batch": first["largest_batch"],
+        "backends": backends,
     }
+    if "planar" in backends:
+        planar = backends["planar"]
+        report.update(baseline=planar["baseline"],
+                      baseline_steps_per_s=planar["baseline_steps_per_s"],
+                      speedup_vs_baseline=planar["speedup_vs_baseline"])
+    return report
 
 
 # ---------------------------------------------------------------------------------------
@@ -305,17 +533,53 @@ def _fmt(x, spec):
 
 
 def _print_row(row):
+    def seconds(x):
+        return f"{'-':>12}" if x is None else f"{x:11.2f}s"
+
     print(f"{row['batch']:>6} {_fmt(row['forward_steps_per_s'], '12.3e')} "
-          f"{_fmt(row['grad_steps_per_s'], '13.3e')} {_fmt(row['compile_s'], '11.2f')}s "
-          f"{_fmt(row.get('grad_compile_s'), '12.2f')}s {_fmt(row['peak_memory_mb'], '9.0f')}",
+          f"{_fmt(row['grad_steps_per_s'], '13.3e'):>13} {seconds(row['compile_s'])} "
+          f"{seconds(row.get('grad_compile_s')):>13} {_fmt(row['peak_memory_mb'], '9.0f')}",
           flush=True)
+
+
+def _print_summary(report: dict) -> None:
+    if "baseline" in report:
+        b = report["baseline"]
+        print(f"baseline (Python loop over {b['scenarios']} jitted single-scenario planar "
+              f"rollouts): {report['baseline_steps_per_s']:.3e} steps/s "
+              f"({b['per_scenario_ms']:.2f} ms/scenario)")
+        print(f"batched forward at batch {report['backends']['planar']['largest_batch']} vs "
+              f"baseline: {report['speedup_vs_baseline']:.1f}x")
+    c = report.get("c_baseline")
+    if c is not None:
+        print(f"MuJoCo C, {c['scenarios']} scenarios one at a time, {c['horizon']} s each "
+              f"({c['substeps']} sub-steps per control step):")
+        for name in C_ROWS:
+            r = c[name]
+            print(f"  {name:<18} {r['steps_per_s']:.3e} steps/s "
+                  f"({r['substeps_per_s']:.3e} sub-steps/s)")
+    for key, rows in report.get("ratios", {}).items():
+        for r in rows:
+            parts = ", ".join(f"{k} {_fmt(v, '.3g')}" for k, v in r.items() if k != "batch")
+            print(f"{key} at batch {r['batch']}: {parts}")
+
+
+def _batches(text: str) -> list[int]:
+    try:
+        return [int(x) for x in text.split(",") if x]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: give comma-separated integers") from None
 
 
 def parse_args(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--batches", type=lambda s: [int(x) for x in s.split(",") if x],
-                    default=None, help="comma-separated batch sizes (default 1,64,1024,4096)")
+    ap.add_argument("--backend", type=lambda s: [x.strip() for x in s.split(",") if x.strip()],
+                    default=list(DEFAULT_BACKENDS),
+                    help=f"comma-separated physics backends, benchmarked in this order, from "
+                         f"{stages.backend_names()} (default planar)")
+    ap.add_argument("--batches", type=_batches, default=None,
+                    help="comma-separated batch sizes (default 1,64,1024,4096)")
     ap.add_argument("--horizon", type=float, default=None,
                     help="simulated time [s] (default 2.0 = 400 control steps)")
     ap.add_argument("--substeps", type=int, default=SimConfig.substeps)
@@ -328,13 +592,27 @@ def parse_args(argv=None):
     ap.add_argument("--no-grad", action="store_true", help="skip the gradient benchmark")
     ap.add_argument("--repeats", type=int, default=None,
                     help="timed calls per point, median reported (default 5)")
+    ap.add_argument("--warmup", type=int, default=1,
+                    help="untimed warm-up calls per point (default 1)")
+    ap.add_argument("--long-call", type=float, default=LONG_CALL_S,
+                    help=f"a warm-up call longer than this [s] is the point's one timed sample "
+                         f"(default {LONG_CALL_S:g})")
     ap.add_argument("--baseline-count", type=int, default=None,
-                    help="scenarios in the Python-loop baseline (default 64)")
+                    help="scenarios in the planar Python-loop baseline (default 64)")
     ap.add_argument("--baseline-repeats", type=int, default=1,
                     help="timed passes over the baseline's scenarios (median)")
+    ap.add_argument("--c-baseline", action=argparse.BooleanOptionalAction, default=None,
+                    help="time MuJoCo C stepping the same scenarios one at a time (default: on "
+                         "when mjx is benchmarked)")
+    ap.add_argument("--c-count", type=int, default=None,
+                    help=f"scenarios of the C rows (default {C_COUNT}; --quick {QUICK_C_COUNT})")
+    ap.add_argument("--c-horizon", type=float, default=None,
+                    help=f"simulated time per scenario of the C rows [s] (default {C_HORIZON}; "
+                         f"--quick {QUICK_C_HORIZON})")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--quick", action="store_true",
-                    help="smoke run: batches 1,64, horizon 0.5 s, 2 repeats, 8 baseline scenarios")
+                    help="smoke run: batches 1,64, horizon 0.5 s, 2 repeats, 8 baseline "
+                         f"scenarios, C rows {QUICK_C_COUNT} scenarios of {QUICK_C_HORIZON} s")
     ap.add_argument("--json", type=Path, default=None, help="write the results to this file")
     ap.add_argument("--devices", type=int, default=1,
                     help="split each batch over this many devices (on the CPU: XLA host "
@@ -344,6 +622,13 @@ def parse_args(argv=None):
         ap.error(f"--devices {args.devices}: this process has {len(jax.devices())} device(s)"
                  f" (on the CPU pass --devices on the command line so it is set before jax "
                  f"starts)")
+    unknown = [b for b in args.backend if b not in stages.backend_names()]
+    if not args.backend or unknown:
+        ap.error(f"--backend {','.join(args.backend)!r}: "
+                 f"{'unknown ' + ', '.join(unknown) if unknown else 'empty'}; give a comma "
+                 f"list of {stages.backend_names()}")
+    if len(set(args.backend)) != len(args.backend):
+        ap.error(f"--backend {','.join(args.backend)!r}: a backend is named twice")
     args.mesh = batch_mesh(jax.devices()[:args.devices])
     q = args.quick
     if args.batches is None:
@@ -354,8 +639,28 @@ def parse_args(argv=None):
         args.repeats = 2 if q else 5
     if args.baseline_count is None:
         args.baseline_count = 8 if q else 64
+    if args.c_baseline is None:
+        args.c_baseline = "mjx" in args.backend
+    if args.c_count is None:
+        args.c_count = QUICK_C_COUNT if q else C_COUNT
+    if args.c_horizon is None:
+        args.c_horizon = QUICK_C_HORIZON if q else C_HORIZON
     if not args.batches or min(args.batches) < 1:
         ap.error("--batches: give positive integers")
+    dt_control = ControllerParams().time_step
+    if not args.horizon >= dt_control:
+        ap.error(f"--horizon {args.horizon}: give at least one control period ({dt_control} s)")
+    for flag, value, low in (("--substeps", args.substeps, 1), ("--repeats", args.repeats, 1),
+                             ("--warmup", args.warmup, 0), ("--latency", args.latency, 0),
+                             ("--baseline-count", args.baseline_count, 1),
+                             ("--c-count", args.c_count, 1)):
+        if value < low:
+            ap.error(f"{flag} {value}: give an integer >= {low}")
+    if not args.long_call > 0:
+        ap.error(f"--long-call {args.long_call}: give a positive number of seconds")
+    if args.c_baseline and not args.c_horizon >= dt_control:
+        ap.error(f"--c-horizon {args.c_horizon}: give at least one control period "
+                 f"({dt_control} s)")
     return args
 
 
@@ -364,18 +669,27 @@ def main(argv=None) -> dict:
     dev = device_info()
     print(f"jaxslide simulate benchmark — {dev['platform']} ({dev['device_kind']}), "
           f"{dev['cpu_count']} CPU cores, jax {jax.__version__}")
-    print(f"horizon {args.horizon} s, substeps {args.substeps}, latency {args.latency}, "
-          f"forward mode {args.forward_mode}, gradient smooth (remat={args.remat}); "
-          f"throughput in scenario-control-steps/s; peak memory: {memory_source()}")
-    print(_HEADER, flush=True)
+    print(f"backends {','.join(args.backend)}; horizon {args.horizon} s, substeps "
+          f"{args.substeps}, latency {args.latency}, forward mode {args.forward_mode}, "
+          f"gradient smooth (reverse mode, remat={args.remat}); throughput in "
+          f"scenario-control-steps/s; peak memory: {memory_source()}")
+    load_start = load_average()
+    count = max(args.batches)
+    if "planar" in args.backend:
+        count = max(count, args.baseline_count)
+    if args.c_baseline:
+        count = max(count, args.c_count)
+    scen_all = generate_scenarios(ScenarioConfig(count=count, seed=args.seed))
     with jax.set_mesh(args.mesh):
-        report = run(args)
+        report = run(args, scen_all)
     report["config"]["mesh_devices"] = args.devices
-    b = report["baseline"]
-    print(f"baseline (Python loop over {b['scenarios']} jitted single-scenario rollouts): "
-          f"{report['baseline_steps_per_s']:.3e} steps/s ({b['per_scenario_ms']:.2f} ms/scenario)")
-    print(f"batched forward at batch {report['largest_batch']} vs baseline: "
-          f"{report['speedup_vs_baseline']:.1f}x")
+    if args.c_baseline:
+        report["c_baseline"] = c_baseline(args, scen_all)
+    if "mjx" in args.backend or args.c_baseline:
+        report["versions"].update(mujoco_versions())
+    report["ratios"] = ratios(report["backends"], report.get("c_baseline"))
+    report["load_average"] = {"start": load_start, "end": load_average()}
+    _print_summary(report)
     if args.json is not None:
         write_json(args.json, report)
     return report

@@ -48,6 +48,76 @@ def test_bench_sim_quick_writes_the_json(tmp_path):
     assert "batch" in proc.stdout and "baseline" in proc.stdout
 
 
+#: Two throughputs of one report recomputed from its own fields (rounding of the JSON floats).
+RATE_RTOL = 1e-9
+
+
+def test_bench_sim_mjx_quick_times_mjx_and_the_c_rows(tmp_path):
+    """``--backend mjx --quick``: the MJX rows, the two MuJoCo C rows in both units (2 sub-steps
+    per control period, so the conversion is not the identity) and the ratios, each consistent
+    with the fields it is computed from. Gradient off: its compile alone takes minutes on the
+    CI CPU (the benchmark's own JSON run covers it)."""
+    out = tmp_path / "bench_mjx.json"
+    proc = run_benchmark("bench_sim.py", "--backend", "mjx", "--quick", "--batches", 2,
+                         "--horizon", 0.1, "--substeps", 2, "--repeats", 1, "--no-grad",
+                         "--c-count", 2, "--c-horizon", 0.05, "--json", out)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    report = json.loads(out.read_text())
+    assert report["config"]["backends"] == ["mjx"] and report["config"]["substeps"] == 2
+    assert {"mujoco", "mujoco_mjx"} <= set(report["versions"])
+    assert "baseline" not in report and "mjx_over_planar" not in report["ratios"]
+    (row,) = report["backends"]["mjx"]["results"]
+    assert report["results"] == [row] and row["batch"] == 2 and row["grad_steps_per_s"] is None
+    assert report["config"]["control_steps"] == 20
+    np.testing.assert_allclose(row["forward_steps_per_s"], 2 * 20 / row["forward_s"],
+                               rtol=RATE_RTOL)
+
+    c = report["c_baseline"]
+    assert (c["scenarios"], c["control_steps"], c["substeps"]) == (2, 10, 2)
+    assert c["timestep"] == 0.005 / 2
+    for name in ("mujoco_plant_step", "mj_step_frozen"):
+        r = c[name]
+        assert r["finite"] is True and r["seconds"] > 0, name
+        np.testing.assert_allclose(r["steps_per_s"], 2 * 10 / r["seconds"], rtol=RATE_RTOL)
+        np.testing.assert_allclose(r["substeps_per_s"], 2 * r["steps_per_s"], rtol=RATE_RTOL)
+    (ratio,) = report["ratios"]["mjx_over_c"]
+    for name in ("mujoco_plant_step", "mj_step_frozen"):
+        np.testing.assert_allclose(ratio[f"forward_over_{name}"],
+                                   row["forward_steps_per_s"] / c[name]["steps_per_s"],
+                                   rtol=RATE_RTOL)
+    assert "mujoco_plant_step" in proc.stdout and "mjx_over_c" in proc.stdout
+
+
+def test_bench_sim_refuses_bad_backend_flags_before_any_work():
+    bad = run_benchmark("bench_sim.py", "--backend", "planar,bogus", timeout=120)
+    assert bad.returncode != 0
+    assert "--backend 'planar,bogus'" in bad.stderr and "unknown bogus" in bad.stderr
+    assert "'mjx'" in bad.stderr and "'planar'" in bad.stderr  # what is allowed
+    bad = run_benchmark("bench_sim.py", "--backend", "mjx", "--c-count", 0, timeout=120)
+    assert bad.returncode != 0 and "--c-count 0" in bad.stderr
+
+
+def test_bench_sim_ratios_by_hand():
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    from bench_sim import ratios
+
+    def row(batch, forward, grad):
+        return {"batch": batch, "forward_steps_per_s": forward, "grad_steps_per_s": grad}
+
+    backends = {"planar": {"results": [row(8, 100.0, 10.0), row(16, 200.0, 20.0)]},
+                "mjx": {"results": [row(8, 25.0, 1.0), row(32, 50.0, None)]}}
+    c_rows = {"mujoco_plant_step": {"steps_per_s": 5.0}, "mj_step_frozen": {"steps_per_s": 50.0}}
+    out = ratios(backends, c_rows)
+    # Only batches both backends ran are paired; a missing gradient gives None.
+    assert out["mjx_over_planar"] == [{"batch": 8, "forward": 0.25, "grad": 0.1}]
+    assert out["mjx_over_c"] == [
+        {"batch": 8, "forward_over_mujoco_plant_step": 5.0, "forward_over_mj_step_frozen": 0.5},
+        {"batch": 32, "forward_over_mujoco_plant_step": 10.0, "forward_over_mj_step_frozen": 1.0}]
+    assert out["planar_over_c"][1]["forward_over_mujoco_plant_step"] == 40.0
+    assert "planar_over_planar" not in out
+    assert ratios(backends, None).keys() == {"mjx_over_planar"}
+
+
 def test_bench_estimator_quick_writes_the_json(tmp_path):
     out = tmp_path / "bench_estimator.json"
     proc = run_benchmark("bench_estimator.py", "--quick", "--json", out)
