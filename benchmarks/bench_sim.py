@@ -30,10 +30,9 @@ rows; the report's ``ratios`` divide the batched rows by them (and MJX by planar
 
 Timing: each function is compiled ahead of time (``lower().compile()``, timed as the compile
 time), called ``--warmup`` times (default once) to warm up, then called ``--repeats`` times
-with ``jax.block_until_ready``; the median is reported. A warm-up call that takes longer than
-``--long-call`` seconds (default 10; the MJX gradient on a CPU) is itself the one timed sample
-of that point (its first-call overhead is negligible against it), so that such points cost
-one call, not 1 + repeats. Peak memory is the device allocator's ``peak_bytes_in_use`` where
+with ``jax.block_until_ready``; the median is reported. After a warm-up call longer than
+``--long-call`` seconds (default 10; the MJX gradient on a CPU) one timed call is made instead
+of ``--repeats``, so that such points cost two calls, not 1 + repeats. Peak memory is the device allocator's ``peak_bytes_in_use`` where
 the backend reports it (GPU), else the process's peak resident set size (CPU); both are peaks
 of the whole process so far, so with batches in increasing order each row is dominated by its
 own batch (a later backend's rows include the earlier backends' peaks). The compiled
@@ -94,7 +93,8 @@ DEFAULT_BACKENDS = ("planar",)
 #: The C rows' scenarios and horizon [s] (``--c-count``, ``--c-horizon``): seconds of wall time.
 C_COUNT, C_HORIZON = 8, 0.5
 QUICK_C_COUNT, QUICK_C_HORIZON = 2, 0.1
-#: A warm-up call longer than this [s] is the point's one timed sample (``--long-call``).
+#: After a warm-up call longer than this [s], one timed call instead of ``--repeats``
+#: (``--long-call``).
 LONG_CALL_S = 10.0
 
 
@@ -209,14 +209,14 @@ def compile_timed(fn, *args):
 def time_samples(fn, *args, repeats: int, warmup: int = 1,
                  long_call: float = float("inf")) -> list[float]:
     """Wall times [s] of the timed calls of ``fn(*args)``: ``warmup`` untimed calls, then
-    ``repeats`` timed ones; a warm-up call longer than ``long_call`` [s] is kept as the one
-    sample instead (a call that long has no first-call overhead worth a second call)."""
+    ``repeats`` timed ones, or only one where a warm-up call took longer than ``long_call``
+    [s] (a call that long varies little from one call to the next; the first call, which may
+    carry one-off costs, is still not timed)."""
     for _ in range(warmup):
         t0 = time.perf_counter()
         jax.block_until_ready(fn(*args))
-        t = time.perf_counter() - t0
-        if t > long_call:
-            return [t]
+        if time.perf_counter() - t0 > long_call:
+            repeats = 1
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
@@ -263,8 +263,8 @@ def make_workloads(config: SimConfig, grad_config: SimConfig, forward_mode: str)
 
 def sim_configs(args, backend: str):
     """The forward and the gradient :class:`SimConfig` of ``backend``."""
-    common = dict(horizon=args.horizon, substeps=args.substeps, latency_steps=args.latency,
-                  backend=backend)
+    common = {"horizon": args.horizon, "substeps": args.substeps,
+              "latency_steps": args.latency, "backend": backend}
     return SimConfig(**common), SimConfig(**common, remat=args.remat)
 
 
@@ -277,7 +277,7 @@ def bench_backend(args, backend: str, scen_all) -> dict:
     fwd_params, grad_params, forward, gradient, single = make_workloads(
         config, grad_config, args.forward_mode)
     sliding = grad_params.controller.sliding
-    timing = dict(repeats=args.repeats, warmup=args.warmup, long_call=args.long_call)
+    timing = {"repeats": args.repeats, "warmup": args.warmup, "long_call": args.long_call}
 
     results = []
     for b in sorted(set(args.batches)):
@@ -367,7 +367,7 @@ def c_baseline(args, scen_all) -> dict:
     mujoco = mujoco_c.mujoco
     dt_control = ControllerParams().time_step
     dt = dt_control / args.substeps
-    control_steps = int(round(args.c_horizon / dt_control))
+    control_steps = round(args.c_horizon / dt_control)
     n_sub = control_steps * args.substeps
     device = host_cpu_device()
     count = args.c_count
@@ -503,8 +503,8 @@ def run(args, scen_all) -> dict:
             "warmup": args.warmup,
             "long_call_s": args.long_call,
             "timing": (f"median wall time of {args.repeats} calls after {args.warmup} warm-up "
-                       f"call(s), jax.block_until_ready; a warm-up call over "
-                       f"{args.long_call} s is the one sample"),
+                       f"call(s), jax.block_until_ready; 1 call after a warm-up call over "
+                       f"{args.long_call} s"),
             "xla_flags": os.environ.get("XLA_FLAGS", ""),
         },
         "peak_memory_source": memory_source(),
@@ -595,8 +595,8 @@ def parse_args(argv=None):
     ap.add_argument("--warmup", type=int, default=1,
                     help="untimed warm-up calls per point (default 1)")
     ap.add_argument("--long-call", type=float, default=LONG_CALL_S,
-                    help=f"a warm-up call longer than this [s] is the point's one timed sample "
-                         f"(default {LONG_CALL_S:g})")
+                    help=f"after a warm-up call longer than this [s], time one call instead of "
+                         f"--repeats (default {LONG_CALL_S:g})")
     ap.add_argument("--baseline-count", type=int, default=None,
                     help="scenarios in the planar Python-loop baseline (default 64)")
     ap.add_argument("--baseline-repeats", type=int, default=1,

@@ -6,6 +6,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -116,6 +117,25 @@ def test_bench_sim_ratios_by_hand():
     assert out["planar_over_c"][1]["forward_over_mujoco_plant_step"] == 40.0
     assert "planar_over_planar" not in out
     assert ratios(backends, None).keys() == {"mjx_over_planar"}
+
+
+def test_bench_sim_time_samples_after_a_long_warmup_times_one_call():
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    from bench_sim import time_samples
+
+    calls = []
+
+    def fn():
+        calls.append(None)
+        time.sleep(0.02)
+        return np.zeros(())
+
+    assert len(time_samples(fn, repeats=3, warmup=1)) == 3 and len(calls) == 4
+    calls.clear()
+    samples = time_samples(fn, repeats=3, warmup=1, long_call=0.01)
+    assert len(samples) == 1 and len(calls) == 2 and samples[0] >= 0.02
+    calls.clear()
+    assert len(time_samples(fn, repeats=2, warmup=0, long_call=0.01)) == 2 and len(calls) == 2
 
 
 def test_bench_estimator_quick_writes_the_json(tmp_path):
