@@ -80,6 +80,10 @@ class MujocoPlant:
         self.data.qvel[:] = np.asarray(start.data.qvel, np.float64)
         self.sensor = np.asarray(start.sensor, np.float64)
         self.servo_integral = np.asarray(start.servo_integral, np.float64)
+        # Compiled now, not at the first step (a real-time loop, a timed one, must not stall).
+        self._applied(*self._args(), np.zeros(2))
+        self._sensor_wrench(self.data.qpos, self.data.qvel, self.data.sensordata)
+        self._observe(*self._args(), np.zeros(6))
 
     @property
     def timestep(self) -> float:
