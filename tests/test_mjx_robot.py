@@ -4,6 +4,8 @@ rearranged but physically equal Qolo giving Qolo's results."""
 
 from __future__ import annotations
 
+import json
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -21,8 +23,8 @@ from tests.conftest import head_on_scenarios
 pytest.importorskip("mujoco")
 
 QOLO_XML = mjx_backend.qolo_robot_mjcf()
-#: The rearranged Qolo against the generated one on the same impacts: peak force (relative),
-#: mean sliding force [N]. The only physical difference is the caster's 0.5 kg at 0.3 m behind
+#: The rearranged Qolo against the generated one on the same impact: peak contact force and
+#: peak sensor force (relative), the mean force of the last 0.25 s [N]. The only physical difference is the caster's 0.5 kg at 0.3 m behind
 #: the axle: 0.045 kg·m² more yaw inertia (1.1 %).
 PEAK_RTOL = 0.01
 MEAN_FORCE_ATOL = 0.5
@@ -84,13 +86,23 @@ def test_a_rearranged_qolo_is_located_by_name(robot_file):
 
 
 def test_a_rearranged_qolo_collides_like_the_generated_one(robot_file):
-    scenarios = head_on_scenarios([0.75, 1.25], approach_time=0.2)
-    own = simulate(SimParams(), scenarios,
-                   SimConfig(horizon=1.5, backend="mjx", mjcf=str(robot_file))).metrics
-    qolo = simulate(SimParams(), scenarios, SimConfig(horizon=1.5, backend="mjx")).metrics
-    assert np.all(np.asarray(qolo.peak_force) > 200.0)  # real impacts
-    np.testing.assert_allclose(own.peak_force, qolo.peak_force, rtol=PEAK_RTOL)
-    np.testing.assert_allclose(own.mean_force, qolo.mean_force, atol=MEAN_FORCE_ATOL)
+    """The same 1.25 m/s impact (wheel command held at 1.25 m/s) on the C engine for both files
+    (MJX equals C on each: the next test and tests/test_mjx_backend.py)."""
+    one = jax.tree_util.tree_map(lambda x: x[0], head_on_scenarios([1.25], approach_time=0.2))
+    runs = {}
+    for name, robot in (("own", mjx_backend.read_robot(robot_file)), ("qolo", mjx_backend.QOLO)):
+        c = MujocoPlant(PlantParams(), one, 1.25e-3, robot)
+        force, sensor = [], []
+        for _ in range(800):  # 1 s: contact at 0.3 s, the peak, the push
+            c.step(np.array([1.25, 0.0]))
+            force.append(float(np.asarray(c.observe(np.zeros(6)).ped_force).sum()))
+            sensor.append(np.linalg.norm(c.sensor[:2]))
+        runs[name] = np.array(force), np.array(sensor)
+    (own_f, own_s), (qolo_f, qolo_s) = runs["own"], runs["qolo"]
+    assert qolo_f.max() > 200.0  # a real impact
+    np.testing.assert_allclose(own_f.max(), qolo_f.max(), rtol=PEAK_RTOL)
+    np.testing.assert_allclose(own_s.max(), qolo_s.max(), rtol=PEAK_RTOL)
+    np.testing.assert_allclose(own_f[-200:].mean(), qolo_f[-200:].mean(), atol=MEAN_FORCE_ATOL)
 
 
 def test_mujoco_c_steps_a_rearranged_robot_like_mjx(robot_file):
@@ -191,3 +203,17 @@ def test_the_command_line_reports_a_broken_robot_before_simulating(tmp_path, cap
     err = capsys.readouterr().err
     assert "site 'ft_sensor' is missing" in err and str(path) in err
     assert not (out / "metrics.json").exists()
+
+
+def test_the_command_line_simulates_a_robot_file_and_records_it(robot_file, tmp_path, capsys):
+    """``jaxslide simulate --mjcf FILE`` runs on the file, and the run folder's config.json names
+    it (so that ``jaxslide render`` re-simulates the same robot)."""
+    config = tmp_path / "tiny.toml"
+    config.write_text("[scenarios]\ncount = 2\nseed = 0\n[simulation]\nhorizon = 0.1\n")
+    out = tmp_path / "run"
+    assert main(["simulate", "--config", str(config), "--mjcf", str(robot_file),
+                 "--out", str(out)]) == 0
+    recorded = json.loads((out / "config.json").read_text())["source"]["simulation"]
+    assert recorded == {"horizon": 0.1, "backend": "mjx", "mjcf": str(robot_file.resolve())}
+    metrics = json.loads((out / "metrics.json").read_text())["per_scenario"]
+    assert np.all(np.isfinite(metrics["progress"])) and len(metrics["progress"]) == 2
