@@ -142,7 +142,7 @@ def planner_view(scenario: Scenarios, ped_position, ped_velocity) -> PlannerView
     ``ped_velocity`` (P, 2)."""
     return PlannerView(attractor=scenario.attractor, max_speed=scenario.nominal_speed,
                        ped_position=ped_position, ped_velocity=ped_velocity,
-                       ped_radius=scenario.ped_radius)
+                       ped_radius=scenario.ped_radius, ped_visible=scenario.ped_visible)
 
 
 def start_distance(params: SimParams, scenarios: Scenarios, config: SimConfig) -> jnp.ndarray:

@@ -131,7 +131,7 @@ def scenario(position=(FAR, 0.0), velocity=(0.0, 0.0), *, body_stiffness=60e3,
         ped_radius=f([PED_RADIUS]), ped_mass=f([mass]), ped_body_stiffness=f([body_stiffness]),
         ped_stance_stiffness=f([stance_stiffness]), ped_stance_damping=f([stance_damping]),
         ped_max_force=f([max_force]), ped_step=f([step]), ped_step_time=f([step_time]),
-        ped_step_duration=f([step_duration]), ped_type=jnp.zeros(1, jnp.int32),
+        ped_step_duration=f([step_duration]), ped_visible=f([1.0]), ped_type=jnp.zeros(1, jnp.int32),
         behaviour=jnp.zeros((), jnp.int32), friction=f(friction), sensor_offset=f(np.zeros(6)),
         key=jnp.zeros(2, jnp.uint32))
 

@@ -28,7 +28,8 @@ class PlannerView:
 
     attractor: (2,) goal in W [m];  max_speed: () nominal speed |ẋ_u| [m/s]
     ped_position, ped_velocity: (P, 2) pedestrian centres in W [m], [m/s];
-    ped_radius: (P,) [m]
+    ped_radius: (P,) [m];  ped_visible: (P,) 1 for a pedestrian the planner may see, 0 for
+    one it may not (its entries are still there: a planner weighs them out)
     """
 
     attractor: jnp.ndarray
@@ -36,6 +37,7 @@ class PlannerView:
     ped_position: jnp.ndarray
     ped_velocity: jnp.ndarray
     ped_radius: jnp.ndarray
+    ped_visible: jnp.ndarray
 
 
 class Planner(NamedTuple):

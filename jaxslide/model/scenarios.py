@@ -59,6 +59,8 @@ class Scenarios:
     ped_max_force: (N, P) largest force the stance (or the walking intent) exerts [N]
     ped_step: (N, P, 2) adversarial step displacement [m] (0: no step)
     ped_step_time, ped_step_duration: (N, P) start and duration of the step [s]
+    ped_visible: (N, P) 1 where the high-level planner sees the pedestrian, 0 where it does not
+        (the adversarial pedestrian who steps out: only the sliding DS meets it, on contact)
     ped_type: (N, P) int index into PEDESTRIAN_TYPES;  behaviour: (N,) index into BEHAVIOURS
     friction: (N,) Coulomb μ at the bumper
     sensor_offset: (N, 6) F/T offset in units of the sensor's ``offset_scale`` [-]
@@ -80,6 +82,7 @@ class Scenarios:
     ped_step: jnp.ndarray
     ped_step_time: jnp.ndarray
     ped_step_duration: jnp.ndarray
+    ped_visible: jnp.ndarray
     ped_type: jnp.ndarray
     behaviour: jnp.ndarray
     friction: jnp.ndarray
@@ -228,6 +231,8 @@ def build_scenarios(*, speed, angle, behaviour, ped_types, walk_velocity, jitter
         position[:, 1:] = np.stack([ahead, lateral], -1)
     is_walker = np.zeros((n, p), bool)
     is_walker[:, 0] = walking
+    visible = np.ones((n, p))
+    visible[:, 0] = np.where(adversarial, 0.0, 1.0)
     zeros = np.zeros(n)
     # Default float: float32, or float64 under jax.enable_x64 (gradient checks).
     as32 = lambda x: jnp.asarray(x, jnp.result_type(float))  # noqa: E731
@@ -242,7 +247,7 @@ def build_scenarios(*, speed, angle, behaviour, ped_types, walk_velocity, jitter
         ped_stance_damping=as32(cols["stance_damping"]),
         ped_max_force=as32(np.where(is_walker, cols["walking_force"], cols["braced_force"])),
         ped_step=as32(step), ped_step_time=as32(step_time),
-        ped_step_duration=as32(step_duration),
+        ped_step_duration=as32(step_duration), ped_visible=as32(visible),
         ped_type=jnp.asarray(ped_types, jnp.int32), behaviour=jnp.asarray(behaviour, jnp.int32),
         friction=as32(friction), sensor_offset=as32(offset),
         key=jnp.asarray(keys, jnp.uint32))

@@ -87,7 +87,8 @@ def test_linear_ds_matches_the_jax_planner_in_float64():
     def reference(gain, look_ahead, pose, attractor, speed):
         planner = linear_ds.LinearDS(gain=gain, lookahead=look_ahead)
         view = PlannerView(attractor=attractor, max_speed=speed, ped_position=jnp.zeros((1, 2)),
-                           ped_velocity=jnp.zeros((1, 2)), ped_radius=jnp.zeros(1))
+                           ped_velocity=jnp.zeros((1, 2)), ped_radius=jnp.zeros(1),
+                           ped_visible=jnp.ones(1))
         return (linear_ds.nominal_command(planner, pose, 0.0, view),
                 linear_ds.tracked_point(planner, pose))
 
