@@ -64,6 +64,10 @@ SCENARIOS = {
     "approach_time": Range(0.2, 10.0),  # [s]
     "friction_range": Range(0.0, 1.5),
     "jitter": Range(0.0, 0.5),
+    # The crowd family (family = "crowd").
+    "crowd_size": Range(1, 63, True),  # pedestrians beside the target
+    "adversary_fraction": Range(0.0, 1.0),
+    "contact_distance_range": Range(1.5, 20.0),  # [m] driven before the target meets the bumper
 }
 
 #: [tune] (``TuneSettings``).
