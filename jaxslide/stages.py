@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import importlib
 
-from jaxslide.control import linear_ds
+from jaxslide.control import linear_ds, velocity_obstacle
 from jaxslide.control.planner import Planner
 from jaxslide.estimation.estimators import ESTIMATORS, check_estimator_weights, get_estimator
 from jaxslide.model import planar
@@ -24,6 +24,7 @@ BACKENDS: dict[str, Backend] = {
 
 PLANNERS: dict[str, Planner] = {
     "linear_ds": linear_ds.PLANNER,
+    "vo_assist": velocity_obstacle.PLANNER,
 }
 
 
