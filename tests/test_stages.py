@@ -96,7 +96,8 @@ def test_a_registered_planner_and_backend_run_by_name(monkeypatch):
 def test_unknown_stage_names_list_the_registered_ones():
     with pytest.raises(ValueError, match=r"backend must be one of \['mjx', 'planar'\], got 'brax'"):
         SimConfig(backend="brax")
-    with pytest.raises(ValueError, match=r"planner must be one of \['linear_ds'\]"):
+    with pytest.raises(ValueError, match=r"planner must be one of \['linear_ds', "
+                                         r"'modulated_ds', 'vo_assist'\]"):
         SimConfig(planner="modulated")
     with pytest.raises(ValueError, match="estimator must be one of"):
         SimConfig(estimator="kalman")
@@ -181,7 +182,27 @@ def test_the_config_file_names_the_stages(tmp_path):
     path.write_text('[simulation]\nbackend = "planar"\nplanner = "linear_ds"\n')
     sim = load_run_config(path).sim
     assert (sim.backend, sim.planner) == ("planar", "linear_ds")
-    path.write_text('[simulation]\nplanner = "modulated_ds"\n')
-    with pytest.raises(ConfigError, match=r"simulation.planner = 'modulated_ds' is not one of "
-                                          r"\['linear_ds'\]"):
+    path.write_text('[simulation]\nplanner = "rvo"\n')
+    with pytest.raises(ConfigError, match=r"simulation.planner = 'rvo' is not one of "
+                                          r"\['linear_ds', 'modulated_ds', 'vo_assist'\]"):
+        load_run_config(path)
+
+
+def test_the_config_files_planner_table_builds_the_planners_parameters(tmp_path):
+    from jaxslide.config import ConfigError, load_run_config
+    from jaxslide.control.modulated_ds import ModulatedDS
+    from jaxslide.control.velocity_obstacle import VOAssist
+
+    path = tmp_path / "c.toml"
+    path.write_text('[simulation]\nplanner = "modulated_ds"\n[planner]\nsafety_margin = 0.2\n')
+    planner = load_run_config(path).params.planner
+    assert isinstance(planner, ModulatedDS) and planner.safety_margin == 0.2
+    path.write_text('[simulation]\nplanner = "vo_assist"\n[planner]\nhorizon = 3\n')
+    planner = load_run_config(path).params.planner
+    assert isinstance(planner, VOAssist) and planner.horizon == 3.0
+    path.write_text('[simulation]\nplanner = "vo_assist"\n[planner]\nsafety_margin = 0.2\n')
+    with pytest.raises(ConfigError, match="safety_margin"):
+        load_run_config(path)
+    path.write_text('[simulation]\nplanner = "modulated_ds"\n[planner]\nsafety_margin = -1\n')
+    with pytest.raises(ConfigError, match="safety_margin"):
         load_run_config(path)

@@ -149,18 +149,37 @@ def estimator_weights_from_dict(table: dict[str, Any], estimator: str, base: Pat
     return None
 
 
-RUN_TABLES = ("scenarios", "simulation", "controller")
+RUN_TABLES = ("scenarios", "simulation", "controller", "planner")
+
+
+def planner_from_dict(table: dict[str, Any], planner: str):
+    """SimParams.planner for the planner stage ``planner`` from the [planner] table: its
+    parameter type (``Planner.params_type``) with the table's fields (numbers; unknown keys are
+    errors naming the field and listing the planner's), checked by the type itself."""
+    from jaxslide.stages import get_planner
+
+    params_type = get_planner(planner).params_type
+    fields = {f.name: f for f in dataclasses.fields(params_type)
+              if not f.metadata.get("static")}
+    check_unknown("planner", table, fields)
+    try:
+        return params_type(**{k: as_float(v) for k, v in table.items()})
+    except (TypeError, ValueError) as e:
+        if isinstance(e, ConfigError):
+            raise
+        raise ConfigError(f"planner ({planner}): {e}") from None
 
 
 def run_config_from_dict(data: dict[str, Any], base: str | Path = ".") -> RunConfig:
     """The run config of a whole file's top-level table. base: folder that relative file
     paths in the config are taken from."""
     check_unknown("config", data, RUN_TABLES)
-    scenarios, simulation, controller = (sub_table(data, k, "") for k in RUN_TABLES)
+    scenarios, simulation, controller, planner = (sub_table(data, k, "") for k in RUN_TABLES)
     sim = simulation_from_dict(simulation, base)
     weights = estimator_weights_from_dict(simulation, sim.estimator, Path(base))
     return RunConfig(
-        params=SimParams(controller=controller_from_dict(controller), estimator=weights),
+        params=SimParams(controller=controller_from_dict(controller), estimator=weights,
+                         planner=planner_from_dict(planner, sim.planner)),
         sim=sim,
         scenarios=scenario_config_from_dict(scenarios),
     )
