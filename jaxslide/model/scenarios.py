@@ -285,7 +285,9 @@ def build_scenarios(*, speed, angle, behaviour, ped_types, walk_velocity, jitter
     ``approach_time`` (at least 0.3 m of free driving). Pedestrian 0's centre at that moment
     is ``c = b + (r_b + r_p) n(γ₀)`` with ``b`` the bumper centre; a walker starts where its
     constant velocity brings it to ``c``; an adversarial pedestrian stands 1 m to the side and
-    steps to ``c`` at ``step_speed``, arriving as the robot does. Bystanders (pedestrians
+    steps to ``c`` at ``step_speed``: its stance anchor arrives as the robot does, the braced
+    body lags it (contact comes later, or not at all; the crowd family's
+    :func:`stance_pass_time` times the step by the body's dynamics). Bystanders (pedestrians
     1..P-1) stand still 1.2–2.5 m ahead and 0.9–1.6 m to either side of the straight path.
     """
     speed = np.asarray(speed, float)
