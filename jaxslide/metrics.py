@@ -23,7 +23,12 @@ separately) sampled at the 200 Hz control rate:
   ``reached_goal``; ``lateral_deviation``: max distance from the straight start–attractor
   line [m]; ``frozen_time``: time with |v| < ``frozen_speed`` before reaching the goal [s].
 - ``secondary_collisions``: contact episodes (f_p > ``event_force``, separated by at least
-  ``reconnect_gap`` without contact) beyond the first, over all pedestrians.
+  ``reconnect_gap`` without contact) beyond the first, over all pedestrians (a re-contact
+  with pedestrian 0 counts too).
+- ``bystander_collisions``: contact episodes, defined as for ``secondary_collisions``, with
+  the bystanders, pedestrians 1..P-1 (pedestrian 0 is the one the scenario aims at): every
+  episode counts, the first included, and none with pedestrian 0 does; 0 means no contact
+  with a bystander above ``event_force`` [-].
 - ``hull_contact_time``: time with more than ``event_force`` on the rigid hull [s];
   ``peak_hull_force``: the largest force on the hull [N].
 
@@ -99,7 +104,7 @@ class MetricState:
     lateral: jnp.ndarray
     last_distance: jnp.ndarray
     gap: jnp.ndarray  # (P,) time since pedestrian p was last in contact [s]
-    episodes: jnp.ndarray  # (P,)
+    episodes: jnp.ndarray  # (P,) contact episodes with pedestrian p so far [-]
     hull_time: jnp.ndarray
     hull_peak: jnp.ndarray
     soft: jnp.ndarray  # (len(SOFT_INTEGRALS),) the smooth surrogates' integrals, by name there
@@ -169,6 +174,7 @@ class Metrics:
     lateral_deviation: jnp.ndarray = metric_field("m")
     frozen_time: jnp.ndarray = metric_field("s", piecewise_constant=True)
     secondary_collisions: jnp.ndarray = metric_field("-", piecewise_constant=True)
+    bystander_collisions: jnp.ndarray = metric_field("-", piecewise_constant=True)
     hull_contact_time: jnp.ndarray = metric_field("s", piecewise_constant=True)
     peak_hull_force: jnp.ndarray = metric_field("N")
     soft_time_above_quasi_static: jnp.ndarray = metric_field("s")
@@ -310,7 +316,8 @@ def finalize_metrics(m: MetricState, *, horizon, dt, force_limit, attractor) -> 
         progress=start_distance - m.last_distance,
         time_to_goal=jnp.where(m.arrived > 0.5, m.arrival_time, horizon),
         reached_goal=m.arrived > 0.5, lateral_deviation=m.lateral, frozen_time=m.frozen_time,
-        secondary_collisions=jnp.maximum(total - 1.0, 0.0), hull_contact_time=m.hull_time,
+        secondary_collisions=jnp.maximum(total - 1.0, 0.0),
+        bystander_collisions=jnp.sum(m.episodes[1:]), hull_contact_time=m.hull_time,
         peak_hull_force=m.hull_peak,
         soft_force_rms=jnp.sqrt(jnp.maximum(
             m.integral("soft_squared_force_error")

@@ -3,8 +3,12 @@ recorded trajectory, with the definitions of jaxslide/metrics.py written out aga
 
 import numpy as np
 import jax
+import jax.numpy as jnp
 
-from jaxslide.metrics import METRIC_NAMES, RMS_FLOOR, SLIDING_TIME_FLOOR, MetricConfig
+from jaxslide.metrics import (INDICATOR_METRICS, METRIC_NAMES, METRIC_UNITS,
+                              PIECEWISE_CONSTANT_METRICS, RMS_FLOOR, SLIDING_TIME_FLOOR,
+                              MetricConfig, finalize_metrics, init_metric_state,
+                              update_metric_state)
 from jaxslide.model.planar import ARC_EDGE_WIDTH, ARC_HALF_WIDTH
 from jaxslide.model.scenarios import ScenarioConfig, generate_scenarios
 from jaxslide.experiments.paper_speeds import paper_speed_scenarios
@@ -19,6 +23,21 @@ METRIC_ATOL = 1e-3
 #: samples, the sums' rounding (ulp 0.125 at Σf² ≈ 2·10⁶ N², √n of them) leaves ~0.01 N² in
 #: the variance, whatever the std; compared as a variance [N²].
 STD_VARIANCE_ATOL = 0.05
+
+
+def reference_episodes(force, cfg: MetricConfig, dt=0.005) -> np.ndarray:
+    """(P,) contact episodes per pedestrian of a (T, P) force record [N]: a sample above
+    event_force starts one when the pedestrian has been out of contact for more than
+    reconnect_gap."""
+    episodes = np.zeros(force.shape[1], int)
+    for p in range(force.shape[1]):
+        gap = 1e3
+        for k in range(force.shape[0]):
+            touching = force[k, p] > cfg.event_force
+            if touching and gap > cfg.reconnect_gap:
+                episodes[p] += 1
+            gap = 0.0 if touching else gap + dt
+    return episodes
 
 
 def reference_metrics(tr, i, attractor, cfg: MetricConfig, f_n=45.0, f_a=15.0, dt=0.005,
@@ -79,15 +98,9 @@ def reference_metrics(tr, i, attractor, cfg: MetricConfig, f_n=45.0, f_a=15.0, d
     line = (attractor - point[0]) / np.linalg.norm(attractor - point[0])
     rel = point - point[0]
     out["lateral_deviation"] = np.max(np.abs(line[0] * rel[:, 1] - line[1] * rel[:, 0]))
-    episodes = 0
-    for p in range(force.shape[1]):
-        gap = 1e3
-        for k in range(T):
-            touching = force[k, p] > cfg.event_force
-            if touching and gap > cfg.reconnect_gap:
-                episodes += 1
-            gap = 0.0 if touching else gap + dt
-    out["secondary_collisions"] = max(episodes - 1, 0)
+    episodes = reference_episodes(force, cfg, dt)
+    out["secondary_collisions"] = max(episodes.sum() - 1, 0)
+    out["bystander_collisions"] = episodes[1:].sum()
 
     # Smooth surrogates.
     sig = lambda x: 1.0 / (1.0 + np.exp(-x))
@@ -125,6 +138,7 @@ COVERAGE = {
     "force above F_n": lambda r: r["force_error"] > 0,
     "force below F_n": lambda r: r["force_error"] < 0,
     "secondary collision": lambda r: r["secondary_collisions"] > 0,
+    "bystander collision": lambda r: r["bystander_collisions"] > 0,
     "bystander hit": lambda r: r["bystander_impulse"] > 0,
     "hull contact": lambda r: r["hull_contact_time"] > 0,
     "reached the goal": lambda r: r["reached_goal"],
@@ -159,3 +173,80 @@ def test_online_metrics_match_the_offline_reference():
     assert set(refs[0]) == set(METRIC_NAMES), "the reference must define every metric"
     missing = [case for case, holds in COVERAGE.items() if not any(holds(r) for r in refs)]
     assert not missing, f"no reference scenario exercises: {missing}"
+
+
+#: Control period of the hand-built force records [s] (the simulator's 200 Hz).
+HAND_DT = 0.005
+
+
+def hand_built_force_record():
+    """(400, 3) force record [N] at HAND_DT, episodes by hand (reconnect_gap 0.25 s = 50
+    samples): pedestrian 0 touched three times, 0.4 s apart (3 episodes, all re-contacts
+    but the first); bystander 1 twice, 0.55 s apart, the second touch broken by a 25 ms dip
+    that is no new episode (2); bystander 2 once at 20 N and once at 4 N, below event_force
+    (1)."""
+    force = np.zeros((400, 3))
+    for start in (10, 100, 200):
+        force[start:start + 10, 0] = 20.0
+    force[30:40, 1] = force[150:160, 1] = force[165:170, 1] = 20.0
+    force[250:260, 2] = 20.0
+    force[300:310, 2] = 4.0
+    return force
+
+
+def online_metrics_of(force, cfg: MetricConfig, dt=HAND_DT):
+    """finalize_metrics of the online accumulators fed the (T, P) ``force`` record (all on the
+    bumper arc, robot standing at the origin, attractor 5 m ahead)."""
+    point, attractor = jnp.zeros(2), jnp.array([5.0, 0.0])
+
+    def step(m, inputs):
+        k, f = inputs
+        m = update_metric_state(cfg, m, time=k * dt, dt=dt, force_limit=45.0,
+                                activation_force=15.0, ped_forces=f, on_arc=jnp.ones_like(f),
+                                speed=jnp.zeros(()), point=point, attractor=attractor)
+        return m, None
+
+    @jax.jit
+    def run(force):
+        m0 = init_metric_state(point, attractor, force.shape[1])
+        m, _ = jax.lax.scan(step, m0, (jnp.arange(force.shape[0], dtype=force.dtype), force))
+        return finalize_metrics(m, horizon=force.shape[0] * dt, dt=dt, force_limit=45.0,
+                                attractor=attractor)
+
+    return jax.device_get(run(jnp.asarray(force, jnp.float32)))
+
+
+def test_bystander_collisions_count_every_bystander_episode_and_none_of_pedestrian_0():
+    cfg = MetricConfig()
+    force = hand_built_force_record()
+    np.testing.assert_array_equal(reference_episodes(force, cfg, HAND_DT), [3, 2, 1])
+    m = online_metrics_of(force, cfg)
+    assert float(m.bystander_collisions) == 3.0  # 2 + 1; pedestrian 0's re-contacts not counted
+    assert float(m.secondary_collisions) == 5.0  # 3 + 2 + 1 episodes, beyond the first
+    # Pedestrian 0 alone, however often re-touched: no bystander collision.
+    m = online_metrics_of(np.where(np.arange(3) == 0, force, 0.0), cfg)
+    assert (float(m.bystander_collisions), float(m.secondary_collisions)) == (0.0, 2.0)
+    # A single bystander touch and nothing else: its first episode counts.
+    only = np.zeros_like(force)
+    only[250:260, 2] = 20.0
+    m = online_metrics_of(only, cfg)
+    assert (float(m.bystander_collisions), float(m.secondary_collisions)) == (1.0, 0.0)
+    assert METRIC_UNITS["bystander_collisions"] == "-"
+    assert "bystander_collisions" in PIECEWISE_CONSTANT_METRICS
+    assert "bystander_collisions" not in INDICATOR_METRICS
+
+
+def test_bystander_collisions_through_simulate_with_a_bystander_in_the_path():
+    """A bystander standing 3.2 m ahead on the robot's path is hit (scenario 0); another
+    scenario's bystander, where it was drawn, is not touched (scenario 1). Both against the
+    episodes of the recorded forces."""
+    cfg = SimConfig(horizon=HORIZON, record=True)
+    sc = generate_scenarios(ScenarioConfig(count=2, seed=5, bystanders=1))
+    sc = sc.replace(ped_position=sc.ped_position.at[0, 1].set([3.2, 0.0]))
+    res = jax.device_get(simulate(SimParams(), sc, cfg))
+    got = np.asarray(res.metrics.bystander_collisions)
+    ref = [reference_episodes(np.asarray(res.trajectory.ped_force[i]), cfg.metrics)[1:].sum()
+           for i in range(2)]
+    np.testing.assert_array_equal(got, ref)
+    assert got[0] >= 1 and np.asarray(res.metrics.bystander_impulse)[0] > 0
+    assert got[1] == 0 and np.asarray(res.metrics.bystander_impulse)[1] == 0
