@@ -27,6 +27,19 @@ rows; the report's ``ratios`` divide the batched rows by them (and MJX by planar
     python benchmarks/bench_sim.py --quick               # smoke run: batches 1, 64; 0.5 s
     python benchmarks/bench_sim.py --devices 2           # each batch split over 2 devices
     python benchmarks/bench_sim.py --backend planar,mjx --batches 256,1024 --horizon 1
+    python benchmarks/bench_sim.py --crowd --batches 256,1024   # 8 pedestrians vs 1
+
+Crowd (``--crowd``): each backend's rows are timed twice per batch, one after the other, on
+the usual single-pedestrian scenarios (the rows above, unchanged) and on crowd scenarios with
+8 pedestrians: the ``[scenarios]`` table of ``configs/crowd.toml`` (Experiment B: the target,
+a screen, two crossers, two counter-flowing walkers, two standing bystanders), its count and
+seed replaced by the benchmark's. Same batches, horizon, workloads (forward and gradient, the
+same loss) and timing; the report's ``crowd`` holds the crowd rows and ``ratios`` their
+throughput over the single-pedestrian rows' (``<backend>_crowd_over_single``, forward and
+gradient per batch). The planner is the default linear DS, which sees no one, so the ratio is
+the physics' and the metrics' cost of 8 pedestrians (the simulation is branch-free: its cost
+depends on the shapes, not on where the pedestrians are). The crowd rows' peak memory is the
+process peak, the single rows' included.
 
 Timing: each function is compiled ahead of time (``lower().compile()``, timed as the compile
 time), called ``--warmup`` times (default once) to warm up, then called ``--repeats`` times
@@ -81,6 +94,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from jaxslide import stages  # noqa: E402
 from jaxslide.control.sliding_ds import ControllerParams  # noqa: E402
+from jaxslide.config.read import read_toml  # noqa: E402
+from jaxslide.config.run import scenario_config_from_dict  # noqa: E402
 from jaxslide.model.scenarios import ScenarioConfig, generate_scenarios  # noqa: E402
 from jaxslide.sharding import batch_mesh, shard_scenarios  # noqa: E402
 from jaxslide.simulate import SimConfig, SimParams, rollout, simulate  # noqa: E402
@@ -96,6 +111,8 @@ QUICK_C_COUNT, QUICK_C_HORIZON = 2, 0.1
 #: After a warm-up call longer than this [s], one timed call instead of ``--repeats``
 #: (``--long-call``).
 LONG_CALL_S = 10.0
+#: The crowd scenarios of ``--crowd``: this file's [scenarios] table (count and seed replaced).
+CROWD_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "crowd.toml"
 
 
 # ---------------------------------------------------------------------------------------
@@ -268,46 +285,76 @@ def sim_configs(args, backend: str):
     return SimConfig(**common), SimConfig(**common, remat=args.remat)
 
 
-def bench_backend(args, backend: str, scen_all) -> dict:
+def bench_row(args, scen, b: int, n_steps: int, fwd_params, grad_params, forward, gradient,
+              timing: dict) -> dict:
+    """One batch's row: the forward and (unless ``--no-grad``) the gradient workload on the
+    batch ``scen`` of ``b`` scenarios, compiled, timed and checked for finite gradients."""
+    sliding = grad_params.controller.sliding
+    row = {"batch": b}
+    compiled, row["compile_s"] = compile_timed(forward, fwd_params, scen)
+    row["forward_temp_mb"] = temp_memory_mb(compiled)
+    samples = time_samples(compiled, fwd_params, scen, **timing)
+    row["forward_s"] = t = statistics.median(samples)
+    row["forward_timed_calls"] = len(samples)
+    row["forward_steps_per_s"] = b * n_steps / t
+    del compiled
+    if not args.no_grad:
+        compiled, row["grad_compile_s"] = compile_timed(gradient, sliding, grad_params, scen)
+        row["grad_temp_mb"] = temp_memory_mb(compiled)
+        samples = time_samples(compiled, sliding, grad_params, scen, **timing)
+        row["grad_s"] = t = statistics.median(samples)
+        row["grad_timed_calls"] = len(samples)
+        row["grad_steps_per_s"] = b * n_steps / t
+        value, grads = compiled(sliding, grad_params, scen)
+        row["grad_finite"] = bool(np.isfinite(float(value)) and all(
+            np.all(np.isfinite(np.asarray(g))) for g in jax.tree_util.tree_leaves(grads)))
+        del compiled
+    else:
+        row.update(grad_compile_s=None, grad_temp_mb=None, grad_s=None, grad_timed_calls=0,
+                   grad_steps_per_s=None, grad_finite=None)
+    row["peak_memory_mb"] = peak_memory_mb()
+    return row
+
+
+def crowd_scenarios(count: int, seed: int):
+    """``count`` crowd scenarios of ``seed``: the [scenarios] table of :data:`CROWD_CONFIG`
+    with its count and seed replaced."""
+    table = {**read_toml(CROWD_CONFIG)["scenarios"], "count": count, "seed": seed}
+    return generate_scenarios(scenario_config_from_dict(table))
+
+
+def pedestrian_count(scenarios) -> int:
+    """P of a scenario batch (its ``ped_position`` is (N, P, 2))."""
+    return int(scenarios.ped_position.shape[1])
+
+
+def bench_backend(args, backend: str, scen_all, crowd_all=None) -> dict:
     """The batched rows of one backend (and, for planar, the Python-loop baseline): a dict with
     ``results`` (one row per batch), ``largest_batch`` and, for planar, ``baseline``,
-    ``baseline_steps_per_s`` and ``speedup_vs_baseline``."""
+    ``baseline_steps_per_s`` and ``speedup_vs_baseline``. With ``crowd_all`` (crowd
+    scenarios) also ``crowd_results``: the same rows on them, each timed right after the
+    single-pedestrian row of its batch."""
     config, grad_config = sim_configs(args, backend)
     n_steps = config.steps(ControllerParams().time_step)
     fwd_params, grad_params, forward, gradient, single = make_workloads(
         config, grad_config, args.forward_mode)
-    sliding = grad_params.controller.sliding
     timing = {"repeats": args.repeats, "warmup": args.warmup, "long_call": args.long_call}
 
-    results = []
+    def rows_of(scenarios, b):
+        scen = jax.block_until_ready(shard_scenarios(scenarios.take(slice(0, b)), args.mesh))
+        return bench_row(args, scen, b, n_steps, fwd_params, grad_params, forward, gradient,
+                         timing)
+
+    results, crowd_results = [], []
     for b in sorted(set(args.batches)):
-        scen = jax.block_until_ready(shard_scenarios(scen_all.take(slice(0, b)), args.mesh))
-        row = {"batch": b}
-        compiled, row["compile_s"] = compile_timed(forward, fwd_params, scen)
-        row["forward_temp_mb"] = temp_memory_mb(compiled)
-        samples = time_samples(compiled, fwd_params, scen, **timing)
-        row["forward_s"] = t = statistics.median(samples)
-        row["forward_timed_calls"] = len(samples)
-        row["forward_steps_per_s"] = b * n_steps / t
-        del compiled
-        if not args.no_grad:
-            compiled, row["grad_compile_s"] = compile_timed(gradient, sliding, grad_params, scen)
-            row["grad_temp_mb"] = temp_memory_mb(compiled)
-            samples = time_samples(compiled, sliding, grad_params, scen, **timing)
-            row["grad_s"] = t = statistics.median(samples)
-            row["grad_timed_calls"] = len(samples)
-            row["grad_steps_per_s"] = b * n_steps / t
-            value, grads = compiled(sliding, grad_params, scen)
-            row["grad_finite"] = bool(np.isfinite(float(value)) and all(
-                np.all(np.isfinite(np.asarray(g))) for g in jax.tree_util.tree_leaves(grads)))
-            del compiled
-        else:
-            row.update(grad_compile_s=None, grad_temp_mb=None, grad_s=None, grad_timed_calls=0,
-                       grad_steps_per_s=None, grad_finite=None)
-        row["peak_memory_mb"] = peak_memory_mb()
-        results.append(row)
-        _print_row(row)
+        results.append(rows_of(scen_all, b))
+        _print_row(results[-1], "single" if crowd_all is not None else None)
+        if crowd_all is not None:
+            crowd_results.append(rows_of(crowd_all, b))
+            _print_row(crowd_results[-1], "crowd")
     out = {"results": results, "largest_batch": results[-1]["batch"]}
+    if crowd_all is not None:
+        out["crowd_results"] = crowd_results
     if backend != "planar":
         return out
 
@@ -437,29 +484,41 @@ def c_baseline(args, scen_all) -> dict:
 C_ROWS = ("mujoco_plant_step", "mj_step_frozen")
 
 
+def paired_ratios(rows: list[dict], reference: list[dict]) -> list[dict]:
+    """Per batch that both lists of rows have: the forward and gradient throughput of
+    ``rows`` over ``reference``'s (gradient None where either has none)."""
+    ref = {r["batch"]: r for r in reference}
+    out = []
+    for r in rows:
+        p = ref.get(r["batch"])
+        if p is None:
+            continue
+        grad = (r["grad_steps_per_s"] / p["grad_steps_per_s"]
+                if r["grad_steps_per_s"] and p["grad_steps_per_s"] else None)
+        out.append({"batch": r["batch"],
+                    "forward": r["forward_steps_per_s"] / p["forward_steps_per_s"],
+                    "grad": grad})
+    return out
+
+
 def ratios(backends: dict, c_rows: dict | None) -> dict:
     """Throughput ratios, per batch: each backend other than planar over planar (forward and
-    gradient), and each backend's forward over each C row (the C rows have no gradient)."""
+    gradient), each backend's forward over each C row (the C rows have no gradient), and,
+    where a backend has ``crowd_results`` (``--crowd``), its crowd rows over its
+    single-pedestrian rows (``<backend>_crowd_over_single``, forward and gradient)."""
     out = {}
-    planar = {r["batch"]: r for r in backends.get("planar", {}).get("results", [])}
+    planar = backends.get("planar", {}).get("results", [])
     for name, bench in backends.items():
         if name != "planar" and planar:
-            rows = []
-            for r in bench["results"]:
-                p = planar.get(r["batch"])
-                if p is None:
-                    continue
-                grad = (r["grad_steps_per_s"] / p["grad_steps_per_s"]
-                        if r["grad_steps_per_s"] and p["grad_steps_per_s"] else None)
-                rows.append({"batch": r["batch"],
-                             "forward": r["forward_steps_per_s"] / p["forward_steps_per_s"],
-                             "grad": grad})
-            out[f"{name}_over_planar"] = rows
+            out[f"{name}_over_planar"] = paired_ratios(bench["results"], planar)
         if c_rows is not None:
             out[f"{name}_over_c"] = [
                 {"batch": r["batch"], **{f"forward_over_{c}": r["forward_steps_per_s"]
                                          / c_rows[c]["steps_per_s"] for c in C_ROWS}}
                 for r in bench["results"]]
+        if "crowd_results" in bench:
+            out[f"{name}_crowd_over_single"] = paired_ratios(bench["crowd_results"],
+                                                             bench["results"])
     return out
 
 
@@ -467,17 +526,19 @@ def ratios(backends: dict, c_rows: dict | None) -> dict:
 # Driver
 
 
-def run(args, scen_all) -> dict:
+def run(args, scen_all, crowd_all=None) -> dict:
     """Every backend's rows (:func:`bench_backend`) under the report's schema: the first
     backend's ``results`` (and planar's baseline) at the top level as in the planar-only
-    benchmark, every backend's under ``backends``."""
+    benchmark, every backend's under ``backends``. With ``crowd_all`` each backend's entry
+    has its ``crowd_results`` too, and the report a ``crowd`` entry: the crowd scenarios'
+    source, both pedestrian counts and the first backend's crowd rows."""
     config, grad_config = sim_configs(args, args.backend[0])
     n_steps = config.steps(ControllerParams().time_step)
     backends = {}
     for name in args.backend:
         print(f"backend {name}:", flush=True)
-        print(_HEADER, flush=True)
-        backends[name] = bench_backend(args, name, scen_all)
+        print(("case    " if crowd_all is not None else "") + _HEADER, flush=True)
+        backends[name] = bench_backend(args, name, scen_all, crowd_all)
     first = backends[args.backend[0]]
     report = {
         "benchmark": "jaxslide.simulate",
@@ -512,6 +573,15 @@ def run(args, scen_all) -> dict:
         "largest_batch": first["largest_batch"],
         "backends": backends,
     }
+    if crowd_all is not None:
+        report["crowd"] = {
+            "scenarios": f"the [scenarios] table of configs/{CROWD_CONFIG.name}, count and "
+                         f"seed replaced by the benchmark's",
+            "pedestrians": pedestrian_count(crowd_all),
+            "single_pedestrians": pedestrian_count(scen_all),
+            "planner": config.planner,
+            "results": first["crowd_results"],
+        }
     if "planar" in backends:
         planar = backends["planar"]
         report.update(baseline=planar["baseline"],
@@ -532,17 +602,24 @@ def _fmt(x, spec):
     return "-" if x is None else format(x, spec)
 
 
-def _print_row(row):
+def _print_row(row, label: str | None = None):
+    """One row of the table; ``label`` (``--crowd``: single or crowd) in a first column."""
     def seconds(x):
         return f"{'-':>12}" if x is None else f"{x:11.2f}s"
 
-    print(f"{row['batch']:>6} {_fmt(row['forward_steps_per_s'], '12.3e')} "
+    print(("" if label is None else f"{label:<7} ")
+          + f"{row['batch']:>6} {_fmt(row['forward_steps_per_s'], '12.3e')} "
           f"{_fmt(row['grad_steps_per_s'], '13.3e'):>13} {seconds(row['compile_s'])} "
           f"{seconds(row.get('grad_compile_s')):>13} {_fmt(row['peak_memory_mb'], '9.0f')}",
           flush=True)
 
 
 def _print_summary(report: dict) -> None:
+    crowd = report.get("crowd")
+    if crowd is not None:
+        print(f"crowd: {crowd['pedestrians']} pedestrians per scenario ({crowd['scenarios']}) "
+              f"against {crowd['single_pedestrians']}; crowd_over_single = crowd throughput "
+              f"/ single-pedestrian throughput")
     if "baseline" in report:
         b = report["baseline"]
         print(f"baseline (Python loop over {b['scenarios']} jitted single-scenario planar "
@@ -610,6 +687,10 @@ def parse_args(argv=None):
                     help=f"simulated time per scenario of the C rows [s] (default {C_HORIZON}; "
                          f"--quick {QUICK_C_HORIZON})")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--crowd", action="store_true",
+                    help="also time every batch on crowd scenarios with 8 pedestrians "
+                         f"(configs/{CROWD_CONFIG.name}'s [scenarios]) right after the "
+                         "single-pedestrian row, and report crowd / single throughput")
     ap.add_argument("--quick", action="store_true",
                     help="smoke run: batches 1,64, horizon 0.5 s, 2 repeats, 8 baseline "
                          f"scenarios, C rows {QUICK_C_COUNT} scenarios of {QUICK_C_HORIZON} s")
@@ -680,8 +761,9 @@ def main(argv=None) -> dict:
     if args.c_baseline:
         count = max(count, args.c_count)
     scen_all = generate_scenarios(ScenarioConfig(count=count, seed=args.seed))
+    crowd_all = crowd_scenarios(max(args.batches), args.seed) if args.crowd else None
     with jax.set_mesh(args.mesh):
-        report = run(args, scen_all)
+        report = run(args, scen_all, crowd_all)
     report["config"]["mesh_devices"] = args.devices
     if args.c_baseline:
         report["c_baseline"] = c_baseline(args, scen_all)

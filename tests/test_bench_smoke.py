@@ -89,6 +89,54 @@ def test_bench_sim_mjx_quick_times_mjx_and_the_c_rows(tmp_path):
     assert "mujoco_plant_step" in proc.stdout and "mjx_over_c" in proc.stdout
 
 
+def test_bench_sim_crowd_quick_times_8_pedestrians_against_1(tmp_path):
+    """``--crowd --quick``: each batch timed on the single-pedestrian scenarios and on
+    configs/crowd.toml's crowd scenarios (8 pedestrians), same batches and horizon; the ratios
+    are the crowd rows' throughput over the single rows'. Gradient off (its two compiles
+    triple the run; the JSON run covers it, the gradient ratio is checked by hand below)."""
+    out = tmp_path / "bench_crowd.json"
+    proc = run_benchmark("bench_sim.py", "--crowd", "--quick", "--batches", 3, "--horizon",
+                         0.1, "--repeats", 1, "--baseline-count", 2, "--no-grad", "--json", out)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    report = json.loads(out.read_text())
+    crowd = report["crowd"]
+    assert (crowd["pedestrians"], crowd["single_pedestrians"]) == (8, 1)
+    assert "crowd.toml" in crowd["scenarios"] and crowd["planner"] == "linear_ds"
+    planar = report["backends"]["planar"]
+    assert crowd["results"] == planar["crowd_results"]
+    assert [r["batch"] for r in crowd["results"]] == [r["batch"] for r in report["results"]] \
+        == [3]
+    assert report["config"]["control_steps"] == 20
+    for single, many in zip(report["results"], crowd["results"]):
+        b = many["batch"]
+        np.testing.assert_allclose(many["forward_steps_per_s"], b * 20 / many["forward_s"],
+                                   rtol=RATE_RTOL)
+        assert many["grad_steps_per_s"] is None and single["forward_steps_per_s"] > 0
+    ratio = report["ratios"]["planar_crowd_over_single"]
+    assert [r["batch"] for r in ratio] == [3]
+    for r, single, many in zip(ratio, report["results"], crowd["results"]):
+        np.testing.assert_allclose(r["forward"], many["forward_steps_per_s"]
+                                   / single["forward_steps_per_s"], rtol=RATE_RTOL)
+        assert r["grad"] is None
+    assert report["baseline_steps_per_s"] > 0  # the single-pedestrian report is all there
+    assert "crowd" in proc.stdout and "planar_crowd_over_single" in proc.stdout
+
+
+def test_bench_sim_crowd_ratios_by_hand():
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    from bench_sim import ratios
+
+    def row(batch, forward, grad):
+        return {"batch": batch, "forward_steps_per_s": forward, "grad_steps_per_s": grad}
+
+    backends = {"planar": {"results": [row(8, 100.0, 10.0), row(16, 200.0, 20.0)],
+                           "crowd_results": [row(8, 50.0, 2.0), row(16, 40.0, None)]}}
+    assert ratios(backends, None) == {"planar_crowd_over_single": [
+        {"batch": 8, "forward": 0.5, "grad": 0.2}, {"batch": 16, "forward": 0.2, "grad": None}]}
+    del backends["planar"]["crowd_results"]
+    assert ratios(backends, None) == {}  # without --crowd: no crowd ratio
+
+
 def test_bench_sim_refuses_bad_backend_flags_before_any_work():
     bad = run_benchmark("bench_sim.py", "--backend", "planar,bogus", timeout=120)
     assert bad.returncode != 0
