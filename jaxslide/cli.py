@@ -82,7 +82,7 @@ def _summarise(metrics, scenarios) -> list[dict]:
 
 #: The metrics in the ``simulate`` summary (units from their Metrics fields).
 SIMULATE_COLUMNS = ("peak_force", "mean_force", "transient_time", "progress", "frozen_time",
-                    "time_above_quasi_static", "secondary_collisions")
+                    "time_above_quasi_static", "secondary_collisions", "bystander_collisions")
 
 
 def _with_mjcf(sim, mjcf):
