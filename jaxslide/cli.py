@@ -1,6 +1,7 @@
 """The ``jaxslide`` command line.
 
     jaxslide experiment paper-speeds --out DIR   Experiment A (SPEC §9) with all controllers
+    jaxslide experiment paper-crowd --out DIR    Experiment B (SPEC §9): MDS and VO in a crowd
     jaxslide simulate --config FILE --out DIR    a batch of scenarios from a config file
     jaxslide estimator generate|train|evaluate|predict|import-tflite ...
                                                  the learned contact estimator (SPEC §8)
@@ -51,6 +52,39 @@ def _experiment_paper_speeds(args) -> int:
                                   force_limit=float(gains.force_limit),
                                   activation_force=float(gains.activation_force)):
             print(f"wrote {p}")
+    return 0
+
+
+def _experiment_paper_crowd(args) -> int:
+    from jaxslide.experiments import paper_crowd as exp
+
+    exp.check_request(args.repetitions, args.horizon, args.example, args.gif_fps)
+    runs = exp.method_runs(args.repetitions, args.seed, args.horizon)  # validated: no work yet
+    scenarios, runs, results = exp.run_paper_crowd(args.repetitions, args.seed, args.horizon,
+                                                   runs=runs)
+    example = exp.choose_example(results) if args.example is None else args.example
+    settings = {"repetitions": args.repetitions, "seed": args.seed, "horizon": args.horizon,
+                "speed": exp.PAPER_SPEED,
+                "adversary_fraction": exp.CROWD_SCENARIOS["adversary_fraction"],
+                "example": example}
+    report = exp.build_report(scenarios, runs, results, settings)
+    print("Experiment B: the sliding DS behind modulated-DS autonomy and VO driver assist "
+          f"(SPEC §9), {args.repetitions} crowd scenarios with the adversary, seed {args.seed}, "
+          f"{args.horizon:g} s")
+    print(exp.format_table(report))
+    print(f"\ncompared with: {exp.COMPARISON}")
+    out = Path(args.out)
+    print(f"\nwrote {exp.write_results(report, out)}")
+    folders = exp.write_run_folders(runs, results, out)
+    for folder in folders.values():
+        print(f"wrote {folder / 'config.json'} (jaxslide render {folder} --scenario K)")
+    if not args.no_plots:
+        print(f"wrote {exp.plot_paths(scenarios, runs, results, example, out)}")
+        print(f"wrote {exp.plot_forces(runs, results, example, out)}")
+    if args.gif != "none":
+        gif = exp.write_animation(args.gif, runs[args.gif][1], results[args.gif], scenarios,
+                                  example, out / f"{args.gif}_run.gif", args.gif_fps)
+        print(f"wrote {gif} (scenario {example})")
     return 0
 
 
@@ -458,6 +492,35 @@ def build_parser() -> argparse.ArgumentParser:
     ps.add_argument("--svr", metavar="PREFIX",
                     help="SVR models PREFIX_{Fx,Fy,Tz}.npz for --estimators svr")
     ps.set_defaults(func=_experiment_paper_speeds)
+
+    from jaxslide.experiments.paper_crowd import (DEFAULT_GIF_FPS, DEFAULT_HORIZON,
+                                                  DEFAULT_REPETITIONS, METHODS)
+    pc = exp_sub.add_parser(
+        "paper-crowd",
+        help="Experiment B: modulated DS (F_n 45 N) and VO driver assist (F_n 30 N) at "
+             "0.65 m/s through a crowd with an invisible adversary",
+        description="Experiment B (SPEC §9): both modes on the same crowd scenarios "
+                    "(configs/crowd.toml with the adversary in every one); prints the "
+                    "comparison beside the paper's numbers and findings and writes "
+                    "DIR/results.json, DIR/runs/{mds,vo}/config.json (for jaxslide render), "
+                    "DIR/paths.png, DIR/force_vs_time.png and an animation DIR/mds_run.gif.")
+    pc.add_argument("--out", required=True, help="output directory")
+    pc.add_argument("--repetitions", type=int, default=DEFAULT_REPETITIONS,
+                    help=f"crowd scenarios per method, the same for both (default "
+                         f"{DEFAULT_REPETITIONS}; the paper recorded 3)")
+    pc.add_argument("--seed", type=int, default=0, help="seed of the scenarios (default 0)")
+    pc.add_argument("--horizon", type=float, default=DEFAULT_HORIZON,
+                    help=f"simulated time [s] (default {DEFAULT_HORIZON:g})")
+    pc.add_argument("--example", type=int, metavar="K",
+                    help="scenario drawn in the plots and the animation (default: the first "
+                         "in which both methods made contact and settled)")
+    pc.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    pc.add_argument("--gif", default="mds", choices=[*METHODS, "none"],
+                    help="the method whose example run is animated (default mds; none: no "
+                         "animation)")
+    pc.add_argument("--gif-fps", type=int, default=DEFAULT_GIF_FPS,
+                    help=f"frames per second of the animation (default {DEFAULT_GIF_FPS})")
+    pc.set_defaults(func=_experiment_paper_crowd)
 
     sim = sub.add_parser("simulate", help="simulate a batch of scenarios from a config file",
                          description="Generate the scenarios of a TOML config (see "
