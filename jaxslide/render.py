@@ -451,8 +451,7 @@ def render(run_dir: str | Path, scenario: int, out: str | Path, fps: int = DEFAU
         from jaxslide.model import mjx_backend
         from jaxslide.render_mujoco import MujocoView
 
-        robot = mjx_backend.read_robot(run.sim.mjcf) if run.sim.mjcf else mjx_backend.QOLO
-        view = MujocoView(robot, frames, scene, time_step)
+        view = MujocoView(mjx_backend.robot_of(run.sim.mjcf), frames, scene, time_step)
         fig, draw, close = view.figure, view.draw, view.close
     else:
         fig, ax = plt.subplots(figsize=figure_size(scene))

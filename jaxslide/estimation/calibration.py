@@ -220,9 +220,6 @@ HELD_BASE_MASS = 1e9
 #: Recordings per compiled ``mujoco`` call (bounds memory: each array is chunk × samples; the
 #: default grid's 36 points make one chunk of a test set and three of a training profile).
 MOUNT_CHUNK = 36
-#: Body index of the base and of the shell in :func:`jaxslide.model.mjx_backend.qolo_mjcf`'s
-#: model (world 0), and its sizes without pedestrians.
-_BASE_BODY, _SHELL_BODY, _BODIES = 1, 2, 3
 
 
 class _NoPedestrians(NamedTuple):
@@ -250,13 +247,13 @@ def _mount_reader(sensor: BumperSensor, geometry: BumperGeometry, substeps: int,
     with jax.ensure_compile_time_eval():
         robot = mjx_backend.Robot(xml=mjx_backend.qolo_robot_mjcf(plant),
                                   source="Qolo (generated, calibration)")
+        lay = mjx_backend.robot_layout(robot)
         c_model = mjx_backend.compile_model(0, dt, robot)
         model = mjx_backend.with_plant(mjx.put_model(c_model), plant,
-                                       _NoPedestrians(ped_mass=jnp.zeros(0)),
-                                       mjx_backend.robot_layout(robot))
+                                       _NoPedestrians(ped_mass=jnp.zeros(0)), lay)
         model = model.replace(
-            body_mass=model.body_mass.at[_BASE_BODY].set(HELD_BASE_MASS),
-            body_inertia=model.body_inertia.at[_BASE_BODY].set(HELD_BASE_MASS))
+            body_mass=model.body_mass.at[lay.base_body].set(HELD_BASE_MASS),
+            body_inertia=model.body_inertia.at[lay.base_body].set(HELD_BASE_MASS))
         start = mjx.make_data(model)
 
     def contact(angle, normal_force, friction_force):
@@ -278,7 +275,7 @@ def _mount_reader(sensor: BumperSensor, geometry: BumperGeometry, substeps: int,
             held, contact(angle, fn, ft), 0.0))(normal_force, friction_force)  # (T, 6) W
 
         def applied(data, wrench):
-            xfrc = jnp.zeros((_BODIES, 6), wrench.dtype).at[_SHELL_BODY].set(wrench)
+            xfrc = jnp.zeros((lay.robot_nbody, 6), wrench.dtype).at[lay.bumper_body].set(wrench)
             return mjx.forward(model, data.replace(xfrc_applied=xfrc))
 
         def period(data, inputs):

@@ -661,6 +661,12 @@ def read_robot(path: str | Path) -> Robot:
         raise RobotModelError(f"mjcf = {str(path)!r}: cannot read it ({e.strerror})") from None
 
 
+def robot_of(mjcf: str = "") -> Robot:
+    """The robot of ``SimConfig.mjcf``: the file's (:func:`read_robot`), or Qolo's generated
+    one for ""."""
+    return read_robot(mjcf) if mjcf else QOLO
+
+
 def backend_for(mjcf: str = "") -> Backend:
     """The backend of the MJCF file ``mjcf`` ("": Qolo's generated model), cached per path."""
     return _backend_for(str(mjcf))
@@ -668,7 +674,7 @@ def backend_for(mjcf: str = "") -> Backend:
 
 @functools.lru_cache(maxsize=16)
 def _backend_for(mjcf: str) -> Backend:
-    return make_backend(read_robot(mjcf) if mjcf else QOLO)
+    return make_backend(robot_of(mjcf))
 
 
 BACKEND = make_backend(QOLO)

@@ -240,13 +240,11 @@ def _pedestrian_columns(types: np.ndarray, jitter: np.ndarray) -> dict[str, np.n
     return cols
 
 
-def generate_scenarios(config: ScenarioConfig) -> Scenarios:
-    """Draw ``config.count`` scenarios of ``config.family`` from ``config.seed`` (NumPy
-    generator: reproducible across platforms and JAX versions)."""
-    if config.family == "crowd":
-        return generate_crowd_scenarios(config)
-    rng = np.random.default_rng(config.seed)
-    n, p = config.count, 1 + config.bystanders
+def _draw_speeds_angles_types(rng: np.random.Generator, config: ScenarioConfig, n: int,
+                              p: int):
+    """The draws both families start with, in this order: (n,) speeds [m/s] from ``speeds``
+    (or uniform in ``speed_range``), (n,) impact angles [rad], (n, p) pedestrian type indices
+    by ``pedestrian_weights``."""
     if config.speed_range is not None:
         speed = rng.uniform(*config.speed_range, size=n)
     else:
@@ -255,6 +253,17 @@ def generate_scenarios(config: ScenarioConfig) -> Scenarios:
     w = np.asarray(config.pedestrian_weights, float)
     ped_types = rng.choice([PEDESTRIAN_TYPES.index(t) for t in config.pedestrian_types],
                            size=(n, p), p=w / w.sum())
+    return speed, angle, ped_types
+
+
+def generate_scenarios(config: ScenarioConfig) -> Scenarios:
+    """Draw ``config.count`` scenarios of ``config.family`` from ``config.seed`` (NumPy
+    generator: reproducible across platforms and JAX versions)."""
+    if config.family == "crowd":
+        return generate_crowd_scenarios(config)
+    rng = np.random.default_rng(config.seed)
+    n, p = config.count, 1 + config.bystanders
+    speed, angle, ped_types = _draw_speeds_angles_types(rng, config, n, p)
     w = np.asarray(config.behaviour_weights, float)
     behaviour = rng.choice([BEHAVIOURS.index(b) for b in config.behaviours], size=n,
                            p=w / w.sum())
@@ -409,14 +418,7 @@ def generate_crowd_scenarios(config: ScenarioConfig) -> Scenarios:
     ``config.seed``; see :func:`build_crowd_scenarios`."""
     rng = np.random.default_rng(config.seed)
     n, p = config.count, 1 + config.crowd_size
-    if config.speed_range is not None:
-        speed = rng.uniform(*config.speed_range, size=n)
-    else:
-        speed = rng.choice(np.asarray(config.speeds, float), size=n)
-    angle = rng.uniform(*config.impact_angle_range, size=n)
-    w = np.asarray(config.pedestrian_weights, float)
-    ped_types = rng.choice([PEDESTRIAN_TYPES.index(t) for t in config.pedestrian_types],
-                           size=(n, p), p=w / w.sum())
+    speed, angle, ped_types = _draw_speeds_angles_types(rng, config, n, p)
     adversary = rng.random(n) < config.adversary_fraction
     contact_distance = rng.uniform(*config.contact_distance_range, size=n)
     side_distance = rng.uniform(*ADVERSARY_SIDE_RANGE, size=n)
