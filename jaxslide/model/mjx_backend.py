@@ -382,14 +382,21 @@ def qolo_mjcf(n_pedestrians: int, timestep: float, robot: Robot = QOLO) -> str:
 
 def mjx_model(n_pedestrians: int, timestep: float, robot: Robot = QOLO) -> mjx.Model:
     """The MJX model of :func:`compile_model`, built once per robot, size, timestep and float
-    precision (called while tracing, it must hold concrete arrays, not the trace's values)."""
-    return _mjx_model(robot, n_pedestrians, float(timestep), bool(jax.config.jax_enable_x64))
+    precision and default device (called while tracing, it must hold concrete arrays, not the
+    trace's values; on the device of ``jax.default_device`` where one is set, so that a plant
+    kept on the host CPU beside a GPU does not mix devices)."""
+    device = jax.config.jax_default_device
+    if isinstance(device, str):  # a platform name ("cpu"): its first device
+        device = jax.devices(device)[0]
+    return _mjx_model(robot, n_pedestrians, float(timestep), bool(jax.config.jax_enable_x64),
+                      device)
 
 
 @functools.lru_cache(maxsize=16)
-def _mjx_model(robot: Robot, n_pedestrians: int, timestep: float, x64: bool) -> mjx.Model:
+def _mjx_model(robot: Robot, n_pedestrians: int, timestep: float, x64: bool,
+               device) -> mjx.Model:
     with jax.ensure_compile_time_eval():
-        return mjx.put_model(compile_model(n_pedestrians, timestep, robot))
+        return mjx.put_model(compile_model(n_pedestrians, timestep, robot), device=device)
 
 
 def plant_values(plant: PlantParams, ped_mass, lay: Layout):
