@@ -38,9 +38,12 @@ def _experiment_paper_speeds(args) -> int:
                        latency_steps=args.latency_steps, record=not args.no_plots)
     estimators = {name: _estimator_weights(name, args.estimator_weights, args.svr)
                   for name in dict.fromkeys(args.estimators)}
+    from jaxslide.model.plant_file import read_plants
+
+    params = SimParams(plant=read_plants(args.plant))
     rows, results = exp.run_paper_speeds(repetitions=args.repetitions, seed=args.seed,
                                          controllers=tuple(args.controllers), config=config,
-                                         estimators=estimators)
+                                         estimators=estimators, params=params)
     print("Experiment A: contact control at several speeds (SPEC §9), "
           f"{args.repetitions} repetitions per speed, seed {args.seed}")
     print(exp.format_table(rows))
@@ -59,7 +62,11 @@ def _experiment_paper_crowd(args) -> int:
     from jaxslide.experiments import paper_crowd as exp
 
     exp.check_request(args.repetitions, args.horizon, args.example, args.gif_fps)
-    runs = exp.method_runs(args.repetitions, args.seed, args.horizon)  # validated: no work yet
+    from jaxslide.model.plant_file import read_plants
+
+    plant = read_plants(args.plant) if args.plant else None
+    runs = exp.method_runs(args.repetitions, args.seed, args.horizon,  # validated: no work yet
+                           plant=plant)
     scenarios, runs, results = exp.run_paper_crowd(args.repetitions, args.seed, args.horizon,
                                                    runs=runs)
     example = exp.choose_example(results) if args.example is None else args.example
@@ -143,6 +150,30 @@ def _add_mjcf_argument(parser) -> None:
                              "needs: README, 'A robot of your own')")
 
 
+def _add_plant_argument(parser) -> None:
+    parser.add_argument("--plant", action="append", default=[], metavar="FILE",
+                        help="a plant file (JSON: README, 'Plant files'; e.g. a calibration's "
+                             "plant.json or sensor.json) applied on top of the config's "
+                             "[plant]; repeat to apply several in order")
+
+
+def _with_plant(run, files, source: dict | None = None):
+    """``run`` (RunConfig) with the plant files ``files`` (``--plant``) applied in order, all
+    read and checked now; and the recorded tables ``source`` with the resulting plant spelled
+    out under [plant] (so that a run folder re-simulates with the plant it ran)."""
+    import dataclasses
+
+    from jaxslide.model.plant_file import plant_to_dict, read_plants
+
+    if not files:
+        return run, source
+    plant = read_plants(files, run.params.plant)
+    run = dataclasses.replace(run, params=run.params.replace(plant=plant))
+    if source is not None:
+        source = {**source, "plant": plant_to_dict(plant)}
+    return run, source
+
+
 def _run_source(config_file) -> dict:
     """The run config file's tables as read, for ``config.json``, with the estimator's files
     (``simulation.estimator_weights``, ``simulation.svr``) made absolute: they are relative to
@@ -157,6 +188,9 @@ def _run_source(config_file) -> dict:
         for field in (*ESTIMATOR_FILES, "mjcf"):
             if isinstance(simulation.get(field), str):
                 simulation[field] = str((base / simulation[field]).resolve())
+    plant = source.get("plant")
+    if isinstance(plant, dict) and isinstance(plant.get("file"), str):
+        plant["file"] = str((Path(config_file).parent / plant["file"]).resolve())
     return json.loads(json.dumps(source, default=str))
 
 
@@ -172,7 +206,7 @@ def _simulate(args) -> int:
 
     run = load_run_config(args.config)
     run = dataclasses.replace(run, sim=_with_mjcf(run.sim, args.mjcf))
-    source = _record_mjcf(_run_source(args.config), run.sim)
+    run, source = _with_plant(run, args.plant, _record_mjcf(_run_source(args.config), run.sim))
     scenarios = generate_scenarios(run.scenarios)
     result = jax.device_get(simulate(run.params, scenarios, run.sim))
     rows = _summarise(result.metrics, scenarios)
@@ -280,6 +314,9 @@ def _tune(args) -> int:
         run = dataclasses.replace(config.run, sim=_with_mjcf(config.run.sim, args.mjcf))
         config = dataclasses.replace(config, run=run,
                                      source=_record_mjcf(dict(config.source), run.sim))
+    if args.plant:
+        run, source = _with_plant(config.run, args.plant, dict(config.source))
+        config = dataclasses.replace(config, run=run, source=source)
     s = config.settings
     print(f"tuning {', '.join(s.gains)} with {s.method}: {s.steps} steps of "
           f"{config.run.scenarios.count} scenarios, {config.run.sim.horizon} s horizon, "
@@ -306,6 +343,7 @@ def _add_tune_parser(sub):
                     help="continue from DIR/checkpoint.npz (same config)")
     tu.add_argument("--no-progress", action="store_true", help="no progress bar")
     _add_mjcf_argument(tu)
+    _add_plant_argument(tu)
     tu.set_defaults(func=_tune)
 
 
@@ -322,7 +360,7 @@ def _sensitivity(args) -> int:
         raise ValueError(f"--fd-samples = {args.fd_samples} must be at least 0")
     if not 0.0 <= args.secant_fraction <= 0.5:
         raise ValueError(f"--secant-fraction = {args.secant_fraction} is outside [0, 0.5]")
-    run = load_run_config(args.config)
+    run, _ = _with_plant(load_run_config(args.config), args.plant)
     scenario_config = run.scenarios
     if args.count is not None:
         scenario_config = dataclasses.replace(scenario_config, count=args.count)
@@ -396,6 +434,7 @@ def _add_sensitivity_parser(sub):
                    help="also write the per-scenario metrics, Jacobians and elasticities")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     _add_mjcf_argument(p)
+    _add_plant_argument(p)
     p.set_defaults(func=_sensitivity)
 
 
@@ -491,6 +530,7 @@ def build_parser() -> argparse.ArgumentParser:
                          "import-tflite)")
     ps.add_argument("--svr", metavar="PREFIX",
                     help="SVR models PREFIX_{Fx,Fy,Tz}.npz for --estimators svr")
+    _add_plant_argument(ps)
     ps.set_defaults(func=_experiment_paper_speeds)
 
     from jaxslide.experiments.paper_crowd import (DEFAULT_GIF_FPS, DEFAULT_HORIZON,
@@ -520,6 +560,7 @@ def build_parser() -> argparse.ArgumentParser:
                          "animation)")
     pc.add_argument("--gif-fps", type=int, default=DEFAULT_GIF_FPS,
                     help=f"frames per second of the animation (default {DEFAULT_GIF_FPS})")
+    _add_plant_argument(pc)
     pc.set_defaults(func=_experiment_paper_crowd)
 
     sim = sub.add_parser("simulate", help="simulate a batch of scenarios from a config file",
@@ -533,6 +574,7 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--out", required=True,
                      help="output directory for metrics.json and config.json")
     _add_mjcf_argument(sim)
+    _add_plant_argument(sim)
     sim.set_defaults(func=_simulate)
     _add_estimator_parser(sub)
     _add_tune_parser(sub)

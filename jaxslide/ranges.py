@@ -158,3 +158,34 @@ GEOMETRY = {
     "radius": Range(0.05, 2.0),
     "offset": Range(-2.0, 2.0),
 }
+
+#: [plant.robot] (``RobotBody``): a wheelchair-sized platform, with or without its rider.
+ROBOT = {
+    "mass": Range(5.0, 500.0),  # [kg]
+    "rider_mass": Range(0.0, 200.0),  # [kg]
+    "yaw_inertia": Range(0.05, 200.0),  # [kg·m²]
+}
+
+#: [plant.servo] (``WheelServo``).
+SERVO = {
+    "speed_bandwidth": Range(0.1, 500.0),  # k_v [1/s]
+    "turn_bandwidth": Range(0.1, 500.0),  # k_ω [1/s]
+    "max_drive_force": Range(1.0, 5000.0),  # F_max [N]
+    "max_drive_torque": Range(0.1, 2000.0),  # τ_max [N·m]
+    "speed_integral_gain": Range(0.0, 5000.0),  # k_i [1/s²]
+    "turn_integral_gain": Range(0.0, 5000.0),  # k_iω [1/s²]
+    "windup_gain": Range(0.0, 100.0),  # c_aw [-]
+}
+
+#: [plant.contact] (``ContactModel``).
+CONTACT = {
+    "padding_stiffness": Range(10.0, 1e7),  # [N/m]
+    "damping_ratio": Range(0.0, 100.0),  # β [s/m]
+    "onset_width": Range(1e-6, 0.05),  # w [m]
+    "friction_speed": Range(1e-5, 1.0),  # ε [m/s]
+}
+
+#: The plant file's tables (``PlantParams``'s fields) and their fields' ranges: a plant file,
+#: a config's [plant] tables and ``--plant`` are all checked against these.
+PLANT = {"robot": ROBOT, "servo": SERVO, "contact": CONTACT, "sensor": SENSOR,
+         "geometry": GEOMETRY}

@@ -1,7 +1,7 @@
 """A run config (``configs/default.toml``) → :class:`RunConfig`: the simulator's parameters,
 static settings and scenario distribution.
 
-Up to three tables, every field optional (the defaults are those of the dataclasses;
+Its tables, every field optional (the defaults are those of the dataclasses;
 ``configs/default.toml`` spells them all out)::
 
     [scenarios]     # ScenarioConfig: how many collision scenarios, which conditions
@@ -9,6 +9,9 @@ Up to three tables, every field optional (the defaults are those of the dataclas
                     # estimator's files: estimator_weights (lstm) or svr (prefix)
     [controller]    # kind, mode, temperature, speed_bound, hysteresis
     [controller.gains]   # SlidingDSGains, each within GAIN_RANGES (SPEC §4), F_r ≤ F_a ≤ F_n
+    [planner]       # the planner stage's parameters (its params_type's fields)
+    [plant]         # file = a plant file, then [plant.robot|servo|contact|sensor|geometry]
+                    # fields (PlantParams; jaxslide.model.plant_file)
 
 The tune config holds these same tables (:mod:`jaxslide.config.tune`).
 """
@@ -22,6 +25,7 @@ from typing import Any
 from jaxslide.config.read import as_float, load, sub_table
 from jaxslide.control.smooth import MODES
 from jaxslide.control.sliding_ds import CONTROLLERS, SPEED_BOUNDS, ControllerParams, SlidingDSGains
+from jaxslide.model.plant_file import plant_from_config
 from jaxslide.model.scenarios import ScenarioConfig
 from jaxslide.ranges import CONTROLLER, GAIN_RANGES, SIMULATION
 from jaxslide.simulate import SimConfig, SimParams
@@ -149,7 +153,7 @@ def estimator_weights_from_dict(table: dict[str, Any], estimator: str, base: Pat
     return None
 
 
-RUN_TABLES = ("scenarios", "simulation", "controller", "planner")
+RUN_TABLES = ("scenarios", "simulation", "controller", "planner", "plant")
 
 
 def planner_from_dict(table: dict[str, Any], planner: str):
@@ -174,12 +178,14 @@ def run_config_from_dict(data: dict[str, Any], base: str | Path = ".") -> RunCon
     """The run config of a whole file's top-level table. base: folder that relative file
     paths in the config are taken from."""
     check_unknown("config", data, RUN_TABLES)
-    scenarios, simulation, controller, planner = (sub_table(data, k, "") for k in RUN_TABLES)
+    scenarios, simulation, controller, planner, plant = (sub_table(data, k, "")
+                                                         for k in RUN_TABLES)
     sim = simulation_from_dict(simulation, base)
     weights = estimator_weights_from_dict(simulation, sim.estimator, Path(base))
     return RunConfig(
         params=SimParams(controller=controller_from_dict(controller), estimator=weights,
-                         planner=planner_from_dict(planner, sim.planner)),
+                         planner=planner_from_dict(planner, sim.planner),
+                         plant=plant_from_config(plant, base)),
         sim=sim,
         scenarios=scenario_config_from_dict(scenarios),
     )
