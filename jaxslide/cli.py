@@ -355,12 +355,15 @@ def _sensitivity(args) -> int:
     from jaxslide.model.scenarios import generate_scenarios
     from jaxslide.tune import sensitivity as sens
 
-    gains = sens.check_gains(args.gains)
     if args.fd_samples < 0:
         raise ValueError(f"--fd-samples = {args.fd_samples} must be at least 0")
     if not 0.0 <= args.secant_fraction <= 0.5:
         raise ValueError(f"--secant-fraction = {args.secant_fraction} is outside [0, 0.5]")
     run, _ = _with_plant(load_run_config(args.config), args.plant)
+    try:
+        gains = sens.check_gains(args.gains, run.sim.planner)
+    except ValueError as e:
+        raise ValueError(f"--gains: {e}") from None
     scenario_config = run.scenarios
     if args.count is not None:
         scenario_config = dataclasses.replace(scenario_config, count=args.count)
@@ -414,7 +417,9 @@ def _add_sensitivity_parser(sub):
     p.add_argument("--count", type=int, help="number of scenarios (default: the config's)")
     p.add_argument("--gains", nargs="+", default=list(DEFAULT_GAINS), metavar="GAIN",
                    help=f"sliding gains to differentiate by (default {' '.join(DEFAULT_GAINS)};"
-                        f" any of {', '.join(GAIN_RANGES)})")
+                        f" any of {', '.join(GAIN_RANGES)}), and the config's planner "
+                        f"parameters as planner.FIELD (e.g. planner.safety_margin with "
+                        f"planner = \"modulated_ds\"; README, 'Sensitivity studies')")
     p.add_argument("--fd-samples", type=int, default=DEFAULT_FD_SAMPLES,
                    help=f"scenarios checked against finite differences (default "
                         f"{DEFAULT_FD_SAMPLES}; 0: no check)")

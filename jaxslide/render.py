@@ -38,7 +38,7 @@ import numpy as np
 
 from jaxslide.config import ConfigError, RunConfig, run_config_from_dict
 from jaxslide.config.read import read_json_object
-from jaxslide.config.run import RUN_TABLES
+from jaxslide.config.run import RUN_TABLES, planner_from_dict
 from jaxslide.control.smooth import MODES
 
 #: The ``--renderer`` choices: ``auto`` is ``mujoco`` where MuJoCo can render, else ``topview``.
@@ -49,6 +49,8 @@ WRITERS = {".gif": "pillow", ".mp4": "ffmpeg"}
 DEFAULT_FPS = 25
 #: The run folder's files.
 CONFIG_FILE, GAINS_FILE = "config.json", "gains.json"
+#: A tuning run's tuned planner parameters, where it tuned any (jaxslide.tune.tuner).
+PLANNER_FILE = "planner.json"
 #: Length of the force arrow per newton of normal contact force [m/N] (100 N ↦ 0.4 m).
 FORCE_ARROW_SCALE = 0.004
 #: Normal force above which a pedestrian counts as in contact and gets the contact point and
@@ -117,8 +119,32 @@ def load_run(run_dir: str | Path) -> RunSource:
     from jaxslide.export import read_gains  # names gains.json in its errors
 
     controller = run.params.controller.replace(sliding=read_gains(gains_path), mode=mode)
-    return RunSource(dataclasses.replace(run, params=run.params.replace(controller=controller)),
-                     f"gains: tuned ({gains_path}), in tune.eval_mode")
+    params = run.params.replace(controller=controller)
+    described = f"gains: tuned ({gains_path}), in tune.eval_mode"
+    planner_path = folder / PLANNER_FILE
+    if planner_path.is_file():
+        params = params.replace(planner=read_tuned_planner(planner_path, run))
+        described += f"; planner parameters: tuned ({planner_path})"
+    return RunSource(dataclasses.replace(run, params=params), described)
+
+
+def read_tuned_planner(path: Path, run):
+    """The planner parameters of a tuning run's ``planner.json`` ({"planner": stage name,
+    "params": {field: value}}) applied to ``run``'s, checked: the stage must be the run's,
+    the fields its own and each value in the field's range (the type's own check)."""
+    doc = read_json_object(path, "tuned planner file")
+    if doc.get("planner") != run.sim.planner:
+        raise ConfigError(f"{path}: planner = {doc.get('planner')!r}, but the run's planner "
+                          f"stage is {run.sim.planner!r}")
+    values = doc.get("params")
+    if not isinstance(values, dict):
+        raise ConfigError(f"{path}: 'params' must be a table of the planner's fields")
+    current = {f.name: getattr(run.params.planner, f.name)
+               for f in dataclasses.fields(run.params.planner) if not f.metadata.get("static")}
+    try:
+        return planner_from_dict({**current, **values}, run.sim.planner)
+    except ConfigError as e:
+        raise ConfigError(f"{path}: {e}") from None
 
 
 def check_out(out: str | Path):

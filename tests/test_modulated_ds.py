@@ -393,3 +393,36 @@ def test_the_planner_runs_in_simulate_and_goes_around_a_standing_bystander():
     # The other scenarios (a walker, an adversarial step, a standing person, each with a
     # bystander 0.9-1.6 m off the path): no bystander is touched.
     assert np.asarray(m.bystander_impulse).max() < IMPULSE_ATOL
+
+
+def test_derivatives_with_several_obstacles_match_central_differences():
+    """With several pedestrians the weights ω_k move with Γ_k: the command's derivative with
+    respect to the pose and to every parameter equals central differences (float64) at
+    random states. (One obstacle has ω = 1 whatever Γ, so the single-obstacle checks above
+    cannot see an error in the weights' derivative.)"""
+    rng = np.random.default_rng(7)
+    h = 1e-6
+    with jax.enable_x64(True):
+        params = jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float64), PARAMS)
+        for _ in range(12):
+            count = 4
+            view = PlannerView(
+                attractor=jnp.array([7.0, 0.0]), max_speed=jnp.array(0.65),
+                ped_position=jnp.asarray(rng.uniform([0.8, -1.5], [4.0, 1.5], (count, 2))),
+                ped_velocity=jnp.asarray(rng.normal(0.0, 0.7, (count, 2))),
+                ped_radius=jnp.full(count, 0.18), ped_visible=jnp.ones(count))
+            pose = jnp.asarray([rng.uniform(0.0, 2.0), rng.uniform(-0.4, 0.4),
+                                rng.uniform(-0.4, 0.4)])
+            tangent_pose = jnp.asarray(rng.normal(size=3))
+            tangent_params = jax.tree_util.tree_map(
+                lambda x: jnp.asarray(rng.normal() * 0.1, jnp.float64), params)
+            jvp = jax.jvp(lambda p, q: _command(p, q, 0.0, view), (params, pose),
+                          (tangent_params, tangent_pose))[1]
+
+            def at(s):
+                shifted = jax.tree_util.tree_map(lambda p, t: p + s * t, params, tangent_params)
+                return _command(shifted, pose + s * tangent_pose, 0.0, view)
+
+            fd = (at(h) - at(-h)) / (2 * h)
+            np.testing.assert_allclose(np.asarray(jvp), np.asarray(fd), rtol=1e-4,
+                                       atol=FD_RTOL)

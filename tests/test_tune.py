@@ -74,7 +74,8 @@ def test_reparametrisation_stays_in_range_and_round_trips():
     assert np.all(np.isfinite(np.asarray(jac))) and np.all(np.diag(np.asarray(jac)) > 0)
     with pytest.raises(ValueError, match=r"lists \['virtual_mass'\] more than once"):
         gain_map.check_tuned(["virtual_mass", "virtual_mass"])
-    with pytest.raises(ValueError, match=r"\['release_force'\] cannot be tuned; tunable gains"):
+    with pytest.raises(ValueError,
+                       match=r"\['release_force'\] cannot be tuned with planner 'linear_ds'"):
         gain_map.check_tuned(["release_force"])
 
 

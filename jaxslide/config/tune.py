@@ -35,7 +35,8 @@ TUNE_CHOICES = {"method": METHODS, "schedule": SCHEDULES, "eval_mode": MODES}
 class TuneSettings:
     """The ``[tune]`` table (ranges: :data:`jaxslide.ranges.TUNE`).
 
-    method: ``adam`` (gradients) or ``cmaes``;  gains: the SPEC §4 names tuned
+    method: ``adam`` (gradients) or ``cmaes``;  gains: the names tuned: SPEC §4 gains, and
+        the planner's tunable parameters as ``planner.<field>`` (``Planner.tunable``)
     steps: optimiser steps (CMA-ES: generations);  learning_rate: Adam's, on z
     schedule: ``constant`` or ``cosine`` (to ``tuner.COSINE_FLOOR`` × learning_rate at
         ``steps``)
@@ -81,9 +82,10 @@ class TuneConfig:
     source: dict = dataclasses.field(default_factory=dict)  # the config as read
 
 
-def settings_kwargs(table: dict[str, Any]) -> dict[str, Any]:
+def settings_kwargs(table: dict[str, Any], planner: str = "linear_ds") -> dict[str, Any]:
     """The validated TuneSettings fields given in ``table`` (a ``[tune]`` table or the
-    command line's overrides): choices, the tuned gains' names, numbers in their ranges."""
+    command line's overrides): choices, the tuned names (gains, and ``planner.<field>``
+    parameters of the planner stage ``planner``), numbers in their ranges."""
     check_unknown("tune", table, [f.name for f in dataclasses.fields(TuneSettings)])
     kwargs: dict[str, Any] = {}
     for name, value in table.items():
@@ -93,7 +95,7 @@ def settings_kwargs(table: dict[str, Any]) -> dict[str, Any]:
             if not isinstance(value, (list, tuple)):
                 raise ConfigError(f"tune.gains: expected a list of names, got {value!r}")
             try:
-                kwargs[name] = gain_map.check_tuned(value)
+                kwargs[name] = gain_map.check_tuned(value, planner)
             except ValueError as e:
                 raise ConfigError(f"tune.{e}") from None
         else:
@@ -133,7 +135,8 @@ def tune_config_from_dict(table: dict[str, Any], base: str | Path = ".") -> Tune
     if run.params.controller.kind != "sliding_ds":
         raise ConfigError(f"controller.kind = {run.params.controller.kind!r}: the tuner tunes "
                           f"the sliding_ds gains")
-    return TuneConfig(run=run, settings=TuneSettings(**settings_kwargs(tune_table)),
+    return TuneConfig(run=run,
+                      settings=TuneSettings(**settings_kwargs(tune_table, run.sim.planner)),
                       objective=objective_from_dict(objective_table))
 
 
@@ -152,7 +155,7 @@ def with_overrides(config: TuneConfig, **settings) -> TuneConfig:
     if not given:
         return config
     try:
-        kwargs = settings_kwargs(given)
+        kwargs = settings_kwargs(given, config.run.sim.planner)
     except ConfigError as e:
         raise ConfigError(f"command-line override: {e}") from None
     return dataclasses.replace(config, settings=dataclasses.replace(config.settings, **kwargs))

@@ -7,7 +7,8 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 from jaxslide.control import smooth
-from jaxslide.control.planner import Planner, PlannerView, look_ahead_point, unicycle_command
+from jaxslide.control.planner import (Planner, PlannerView, TunableParam, look_ahead_point,
+                                     unicycle_command)
 from jaxslide.pytree import pytree_dataclass
 
 #: Point ahead of the axle whose velocity the unicycle conversion tracks [m].
@@ -46,4 +47,9 @@ def nominal_command(planner: LinearDS, pose, time, view: PlannerView):
     return unicycle_command(pose, velocity, planner.lookahead)
 
 
-PLANNER = Planner(tracked_point=tracked_point, command=nominal_command, params_type=LinearDS)
+#: K from a slow approach (0.2/s: 5 s to close the last metre's error) to 5/s (the speed limit
+#: binds up to 0.13 m from the goal at Qolo's 0.65 m/s).
+TUNABLE = {"gain": TunableParam(0.2, 5.0, log=True, unit="1/s")}
+
+PLANNER = Planner(tracked_point=tracked_point, command=nominal_command, params_type=LinearDS,
+                  tunable=TUNABLE)

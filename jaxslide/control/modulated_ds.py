@@ -67,7 +67,8 @@ import jax.numpy as jnp
 
 from jaxslide.control import smooth
 from jaxslide.control.linear_ds import LOOKAHEAD, LinearDS, linear_ds_velocity
-from jaxslide.control.planner import Planner, PlannerView, look_ahead_point, unicycle_command
+from jaxslide.control.planner import (Planner, PlannerView, TunableParam, look_ahead_point,
+                                     unicycle_command)
 from jaxslide.geometry import QOLO_BUMPER_RADIUS
 from jaxslide.pytree import pytree_dataclass, static_field
 from jaxslide.ranges import Range
@@ -289,7 +290,10 @@ def obstacle_weights(gamma, presence):
     logit = jnp.log(jnp.maximum(presence, PRESENCE_FLOOR)) - log_d
     top = jnp.max(jnp.where(present, logit, -jnp.inf))
     top = jax.lax.stop_gradient(jnp.where(jnp.any(present), top, 0.0))
-    e = jnp.where(present, jnp.exp(jnp.minimum(logit - top, 0.0)), 0.0)
+    # logit − top ≤ 0 for every present obstacle (top is their maximum), so exp never
+    # overflows; no clamp at 0, whose derivative at the maximum itself (a tie) would halve
+    # the closest obstacle's share of the derivative.
+    e = jnp.exp(jnp.where(present, logit - top, -jnp.inf))
     total = jnp.sum(e)
     return e / jnp.where(total > 0.0, total, 1.0)
 
@@ -362,5 +366,18 @@ def modulated_command(params: ModulatedDS, pose, time, view: PlannerView):
     return unicycle_command(pose, velocity, params.lookahead)
 
 
+#: What the tuner and the sensitivity study may vary (``planner.<field>``), and over which
+#: range: the safety margin from 0 (the bumper circle just touches the leg where the tracked
+#: point meets the boundary) to 0.5 m (an exclusion radius of 0.5 + r_b + r_p ≈ 1 m about an
+#: adult's centre: wider, and the crowd's bystanders 0.8–1.6 m beside the path close the
+#: passage); the reactivity ρ a factor 4 either side of the paper's ρ = 1 (below: the
+#: modulation acts only near the boundary; above: it turns the robot away from further out);
+#: the nominal DS's gain K as for the linear DS.
+TUNABLE = {
+    "safety_margin": TunableParam(0.0, 0.5, unit="m"),
+    "reactivity": TunableParam(0.25, 4.0, log=True),
+    "gain": TunableParam(0.2, 5.0, log=True, unit="1/s"),
+}
+
 PLANNER = Planner(tracked_point=tracked_point, command=modulated_command,
-                  params_type=ModulatedDS)
+                  params_type=ModulatedDS, tunable=TUNABLE)

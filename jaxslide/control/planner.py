@@ -8,6 +8,9 @@ its own parameter pytree (``SimParams.planner``, of the type ``params_type``):
   in W; the metrics measure progress and lateral deviation on it (SPEC §7).
 - ``command(params, pose, time, view) -> (2,)``: the nominal (v, ω) [m/s, rad/s] at robot
   pose (3,) and time () [s], from what the planner may see (:class:`PlannerView`).
+- ``tunable``: the parameters the tuner and the sensitivity study may vary (named
+  ``planner.<field>`` there), each a :class:`TunableParam`: its tuning range (physically
+  sensible, inside the field's allowed range), scale and unit.
 
 A new planner is one new file that defines its ``Planner`` and one line in
 :data:`jaxslide.stages.PLANNERS`.
@@ -40,6 +43,16 @@ class PlannerView:
     ped_visible: jnp.ndarray
 
 
+class TunableParam(NamedTuple):
+    """The tuning range of one planner parameter: [lo, hi] in ``unit``; ``log``: tuned on a
+    logarithmic scale between the bounds (both > 0), for ranges spanning a decade or more."""
+
+    lo: float
+    hi: float
+    log: bool = False
+    unit: str = "-"
+
+
 class Planner(NamedTuple):
     """A high-level planner: see the module docstring for each function's contract."""
 
@@ -47,6 +60,8 @@ class Planner(NamedTuple):
     command: Callable
     #: The type ``SimParams.planner`` must have.
     params_type: type
+    #: Field name → :class:`TunableParam` (empty: nothing to tune).
+    tunable: dict = {}
 
 
 def unicycle_command(pose, velocity_world, lookahead):

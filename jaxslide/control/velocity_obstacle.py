@@ -57,7 +57,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxslide.control import smooth
-from jaxslide.control.planner import Planner, PlannerView, look_ahead_point, unicycle_command
+from jaxslide.control.planner import (Planner, PlannerView, TunableParam, look_ahead_point,
+                                     unicycle_command)
 from jaxslide.geometry import QOLO_BUMPER_OFFSET, QOLO_BUMPER_RADIUS
 from jaxslide.pytree import pytree_dataclass
 
@@ -313,4 +314,15 @@ def assist_command(params: VOAssist, pose, time, view: PlannerView):
     return unicycle_command(pose, u, params.lookahead)
 
 
-PLANNER = Planner(tracked_point=tracked_point, command=assist_command, params_type=VOAssist)
+#: What the tuner and the sensitivity study may vary (``planner.<field>``), and over which
+#: range: the margin from 0 to 0.5 m (as the modulated DS's safety margin), and the horizon τ
+#: from 0.5 s (a walker at 1.2 m/s is 0.6 m away when it starts to count: later than Qolo's
+#: 2 m/s² can brake from 0.65 m/s plus the bumper's reach) to 5 s (among 8 pedestrians the
+#: velocity obstacles then cover most of the speed disc and the assist stalls the operator).
+TUNABLE = {
+    "margin": TunableParam(0.0, 0.5, unit="m"),
+    "horizon": TunableParam(0.5, 5.0, log=True, unit="s"),
+}
+
+PLANNER = Planner(tracked_point=tracked_point, command=assist_command, params_type=VOAssist,
+                  tunable=TUNABLE)

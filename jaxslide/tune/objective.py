@@ -173,9 +173,9 @@ def eval_sim(config: TuneConfig) -> SimConfig:
 
 
 def with_gains(params: SimParams, z, names) -> SimParams:
-    """``params`` with the tuned gains ``names`` set from the unconstrained z (G,)."""
-    sliding = gain_map.from_unconstrained(z, params.controller.sliding, names)
-    return params.replace(controller=params.controller.replace(sliding=sliding))
+    """``params`` with the tuned names (gains and ``planner.<field>`` parameters) set from
+    the unconstrained z (G,)."""
+    return gain_map.apply_unconstrained(z, params, names)
 
 
 def make_objective(config: TuneConfig, params: SimParams, sim: SimConfig):

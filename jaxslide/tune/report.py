@@ -12,7 +12,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxslide import grouping
-from jaxslide.control.sliding_ds import GAIN_RANGES
 from jaxslide.metrics import METRIC_NAMES, METRIC_UNITS
 from jaxslide.tune import gains as gain_map
 from jaxslide.simulate import start_distance
@@ -76,9 +75,11 @@ def format_report(before: dict, after: dict, gains_before: dict, gains_after: di
     return "\n".join(lines)
 
 
-def plot_curves(curves: list[dict], names, path: Path, selected: dict | None = None) -> Path:
+def plot_curves(curves: list[dict], names, path: Path, selected: dict | None = None,
+                planner: str = "linear_ds") -> Path:
     """``curves.png``: the training (minibatch) and held-out objective against scenario
-    rollouts, then one panel per tuned gain in its own unit over its SPEC §4 range (M on a
+    rollouts, then one panel per tuned gain in its own unit over its SPEC §4 range (a planner
+    parameter over its tuning range, ``planner``: the run's planner stage; M on a
     log scale, as it is tuned), with the selected gains (``selected``: the curves entry of
     the best held-out evaluation) marked in every panel."""
     import matplotlib
@@ -106,19 +107,19 @@ def plot_curves(curves: list[dict], names, path: Path, selected: dict | None = N
     ax.set_ylabel("objective")
     ax.legend(fontsize=7)
     for ax, n in zip(axes[1:], names):
-        lo, hi = GAIN_RANGES[n]
+        lo, hi = gain_map.param_range(n, planner)
         ax.plot(rollouts, [c["gains"][n] for c in curves], "-", color="C0", lw=1.0)
         if selected is not None:
             ax.axvline(selected["rollouts"], color="r", lw=0.8, ls=":")
             ax.plot([selected["rollouts"]], [selected["gains"][n]], "r*", ms=12,
                     label=f"selected: {selected['gains'][n]:.3g}")
             ax.legend(fontsize=7)
-        if n in gain_map.LOG_SCALED:
+        if gain_map.is_log_scaled(n, planner):
             ax.set_yscale("log")
         ax.set_ylim(lo, hi)
         ax.set_title(n, fontsize=9)
         ax.set_xlabel("scenario rollouts")
-        ax.set_ylabel(f"{n} [{gain_map.GAIN_UNITS.get(n, '-')}]", fontsize=8)
+        ax.set_ylabel(f"{n} [{gain_map.unit_of(n, planner)}]", fontsize=8)
     for ax in axes[panels:]:
         ax.set_visible(False)
     fig.tight_layout()

@@ -26,7 +26,9 @@ tuned gains are those of the best held-out evaluation (the start included), as e
 stopping restores its best point; their held-out score is thus a slightly optimistic
 estimate (``benchmarks/bench_tune.py`` scores them on an independent set as well).
 
-DIR receives: ``gains.json`` (the tuned gains by SPEC §4 name), ``report.json`` (before/after
+DIR receives: ``gains.json`` (the tuned gains by SPEC §4 name; where ``tune.gains`` names
+planner parameters, ``planner.<field>``, also ``planner.json``: the planner stage and all its
+parameters, the tuned ones at their tuned values), ``report.json`` (before/after
 metrics on the held-out set, overall, per speed and per pedestrian type, and the objective's
 terms; :mod:`jaxslide.tune.report`), ``config.json`` (the resolved config), ``curves.json`` and
 ``curves.png`` (training and held-out objective against steps and scenario-rollouts, and each
@@ -57,6 +59,11 @@ from jaxslide.tune.objective import (evaluation_params, eval_sim, make_objective
 from jaxslide.tune.report import evaluate_gains, format_report, plot_curves
 from jaxslide.tune.screen import screen_start
 from jaxslide.tune.streams import held_out, minibatch
+
+#: Where a run that tunes planner parameters writes them (beside gains.json, which the
+#: robot's export reads and which holds the sliding-DS gains only; read back by
+#: jaxslide render).
+PLANNER_FILE = "planner.json"
 
 #: The cosine schedule ends at this fraction of the learning rate.
 COSINE_FLOOR = 0.1
@@ -139,7 +146,7 @@ def tune(config: TuneConfig, out, resume: bool = False, progress: bool = True,
     config_file.write_text(json.dumps(resolved, indent=2) + "\n")
 
     names = s.gains
-    base = config.run.params.controller.sliding
+    base = config.run.params
     z0 = jnp.asarray(gain_map.to_unconstrained(base, names))
     eval_scenarios = held_out(config)
     evaluate = jax.jit(make_objective(config, evaluation_params(config), eval_sim(config)))
@@ -153,7 +160,7 @@ def tune(config: TuneConfig, out, resume: bool = False, progress: bool = True,
         z0, candidates, values = screen_start(config, z0, population_value)
         screened = {"rollouts": len(values) * config.run.scenarios.count,
                     "start_value": float(values[0]), "best_value": float(values.min()),
-                    "gains": gain_map.gains_dict(gain_map.from_unconstrained(z0, base, names))}
+                    "gains": gain_map.tuned_values(z0, base, names)}
 
     state = optimizer.init(z0)
     curves: list[dict] = []
@@ -167,8 +174,7 @@ def tune(config: TuneConfig, out, resume: bool = False, progress: bool = True,
     if not curves:
         curves.append({"step": 0, "rollouts": 0, "train_objective": None,
                        "held_out_objective": before["objective"],
-                       "gains": gain_map.gains_dict(
-                           gain_map.from_unconstrained(z_config, base, names)), "seconds": 0.0,
+                       "gains": gain_map.tuned_values(z_config, base, names), "seconds": 0.0,
                        "z": np.asarray(z_config).tolist()})
         if screened:  # the screened start: step 0 again, after the screening's rollouts
             curves.append({"step": 0, "rollouts": screened["rollouts"],
@@ -193,7 +199,7 @@ def tune(config: TuneConfig, out, resume: bool = False, progress: bool = True,
         bar.set_postfix(objective=f"{float(value):.4f}")
         record = {"step": step + 1, "rollouts": spent + (step + 1) * per_step,
                   "train_objective": float(value), "held_out_objective": None,
-                  "gains": gain_map.gains_dict(gain_map.from_unconstrained(state.z, base, names)),
+                  "gains": gain_map.tuned_values(state.z, base, names),
                   "seconds": time.perf_counter() - start}
         if (step + 1) % s.eval_every == 0 or step + 1 == s.steps:
             record["held_out_objective"] = evaluate_gains(config, state.z, eval_scenarios,
@@ -212,8 +218,8 @@ def tune(config: TuneConfig, out, resume: bool = False, progress: bool = True,
     chosen = min(scored, key=lambda c: c["held_out_objective"])
     z_after = jnp.asarray(chosen["z"], z0.dtype)
     after = evaluate_gains(config, z_after, eval_scenarios, evaluate)
-    gains_before = gain_map.gains_dict(gain_map.from_unconstrained(z_before, base, names))
-    gains_after = gain_map.gains_dict(gain_map.from_unconstrained(z_after, base, names))
+    gains_before = gain_map.tuned_values(z_before, base, names)
+    gains_after = gain_map.tuned_values(z_after, base, names)
     steps = curves[-1]["step"]
     if converged:
         log(f"converged after {steps} steps: the best held-out objective improved by less "
@@ -228,10 +234,17 @@ def tune(config: TuneConfig, out, resume: bool = False, progress: bool = True,
               "gains_before": gains_before, "gains_after": gains_after,
               "before": before, "after": after,
               "seconds": curves[-1]["seconds"], "device": jax.devices()[0].device_kind}
-    (out / "gains.json").write_text(json.dumps(gains_after, indent=2) + "\n")
+    sliding_after = {k: v for k, v in gains_after.items() if not gain_map.is_planner_name(k)}
+    (out / "gains.json").write_text(json.dumps(sliding_after, indent=2) + "\n")
+    if any(gain_map.is_planner_name(n) for n in names):
+        planner_after = {"planner": config.run.sim.planner,
+                         "params": {gain_map.planner_field(k): v for k, v in gains_after.items()
+                                    if gain_map.is_planner_name(k)}}
+        (out / PLANNER_FILE).write_text(json.dumps(planner_after, indent=2) + "\n")
     (out / "report.json").write_text(json.dumps(report, indent=1) + "\n")
     (out / "curves.json").write_text(json.dumps(curves, indent=1) + "\n")
-    plot_curves(curves, names, out / "curves.png", selected=chosen)
+    plot_curves(curves, names, out / "curves.png", selected=chosen,
+                planner=config.run.sim.planner)
     log(format_report(before, after, gains_before, gains_after, names))
     log(f"tuned gains: the best held-out evaluation, step {chosen['step']} of {steps} "
         f"({chosen['rollouts']} rollouts); the last iterate scored "

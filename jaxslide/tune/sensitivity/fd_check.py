@@ -89,7 +89,7 @@ def check_against_finite_differences(params: SimParams, scenarios: Scenarios, co
     float32 study of the whole batch), ``float32_vs_float64`` (its rows of the sample against
     the float64 AD Jacobian of its mode).
     """
-    gain_names = check_gains(gains)
+    gain_names = check_gains(gains, config.planner)
     for m in modes:
         if m not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {m!r}")

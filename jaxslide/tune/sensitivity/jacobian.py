@@ -19,6 +19,7 @@ from jaxslide.control.sliding_ds import GAIN_RANGES, SlidingDSGains
 from jaxslide.metrics import INDICATOR_METRICS, METRIC_NAMES
 from jaxslide.model.scenarios import Scenarios
 from jaxslide.simulate import SimConfig, SimParams, simulate
+from jaxslide.tune import gains as gain_map
 
 #: Gains studied by default: M, λ_n, F_n, ξ_max (the paper's tuned ones; λ_t is 0 at the
 #: paper's point, where its elasticity is undefined).
@@ -59,18 +60,22 @@ class Sensitivity(NamedTuple):
     gain_values: jnp.ndarray
 
 
-def check_gains(gains) -> tuple[str, ...]:
-    """Validate gain names against the SPEC §4 table (GAIN_RANGES); returns them as a tuple."""
+def check_gains(gains, planner: str = "linear_ds") -> tuple[str, ...]:
+    """Validate the names to differentiate by: SPEC §4 gains (GAIN_RANGES) or the tunable
+    parameters ``planner.<field>`` of the planner stage ``planner`` (``Planner.tunable``);
+    returns them as a tuple."""
     if isinstance(gains, str):
         gains = (gains,)
     gains = tuple(gains)
+    planner_params = gain_map.planner_tunable(planner)
+    known = ", ".join([f"{k} {GAIN_RANGES[k]}" for k in GAIN_RANGES]
+                      + [f"{k} ({p.lo}, {p.hi})" for k, p in planner_params.items()])
     if not gains:
-        raise ValueError(f"give at least one gain; known gains: {sorted(GAIN_RANGES)}")
-    unknown = [g for g in gains if g not in GAIN_RANGES]
+        raise ValueError(f"give at least one gain; known: {known}")
+    unknown = [g for g in gains if g not in GAIN_RANGES and g not in planner_params]
     if unknown:
-        known = ", ".join(f"{k} {GAIN_RANGES[k]}" for k in GAIN_RANGES)
-        raise ValueError(f"unknown gain(s) {unknown}; the sliding-DS gains (SPEC §4, with "
-                         f"their ranges) are: {known}")
+        raise ValueError(f"unknown gain(s) {unknown}; the sliding-DS gains (SPEC §4) and the "
+                         f"planner {planner!r}'s parameters, with their ranges, are: {known}")
     duplicates = sorted({g for g in gains if gains.count(g) > 1})
     if duplicates:
         raise ValueError(f"gain(s) {duplicates} given more than once")
@@ -78,16 +83,24 @@ def check_gains(gains) -> tuple[str, ...]:
 
 
 def with_gains(params: SimParams, gain_names, values) -> SimParams:
-    """``params`` with the sliding gains ``gain_names`` set to ``values`` (G,)."""
+    """``params`` with the named sliding gains and ``planner.<field>`` parameters set to
+    ``values`` (G,)."""
     sliding = params.controller.sliding.replace(
-        **{name: values[i] for i, name in enumerate(gain_names)})
-    return params.replace(controller=params.controller.replace(sliding=sliding))
+        **{name: values[i] for i, name in enumerate(gain_names)
+           if not gain_map.is_planner_name(name)})
+    params = params.replace(controller=params.controller.replace(sliding=sliding))
+    planner = {gain_map.planner_field(name): values[i] for i, name in enumerate(gain_names)
+               if gain_map.is_planner_name(name)}
+    return params.replace(planner=params.planner.replace(**planner)) if planner else params
 
 
 def gain_vector(params: SimParams, gain_names) -> jnp.ndarray:
-    """(G,) current values of the named sliding gains, in the default float dtype."""
+    """(G,) current values of the named gains and planner parameters, in the default float
+    dtype."""
     sliding: SlidingDSGains = params.controller.sliding
-    return jnp.asarray([getattr(sliding, n) for n in gain_names], jnp.result_type(float))
+    return jnp.asarray([getattr(params.planner, gain_map.planner_field(n))
+                        if gain_map.is_planner_name(n) else getattr(sliding, n)
+                        for n in gain_names], jnp.result_type(float))
 
 
 def metric_matrix(params, scenarios, values, config, gain_names):
@@ -135,7 +148,7 @@ def sensitivities(params: SimParams, scenarios: Scenarios, config: SimConfig = S
                   gains=DEFAULT_GAINS) -> Sensitivity:
     """Forward-mode per-scenario Jacobian of every float metric with respect to ``gains``
     (names of SlidingDSGains fields), at the gains in ``params``, in ``params``' mode."""
-    gain_names = check_gains(gains)
+    gain_names = check_gains(gains, config.planner)
     values = gain_vector(params, gain_names)
     metrics, jac = forward_jacobian(params, scenarios, values, config, gain_names)
     return Sensitivity(metrics=metrics, jacobian=jac,
@@ -151,7 +164,7 @@ def finite_differences(params: SimParams, scenarios: Scenarios, config: SimConfi
     Run it in float64 (``with jax.enable_x64(True)``, scenarios built inside) with the
     default step: in float32 a relative step of 1e-5 is below the metrics' rounding noise.
     """
-    gain_names = check_gains(gains)
+    gain_names = check_gains(gains, config.planner)
     values = gain_vector(params, gain_names)
     columns = []
     for j in range(len(gain_names)):
@@ -166,16 +179,17 @@ def finite_differences(params: SimParams, scenarios: Scenarios, config: SimConfi
 def secant_sensitivities(params: SimParams, scenarios: Scenarios,
                          config: SimConfig = SimConfig(), gains=DEFAULT_GAINS,
                          fraction: float = SECANT_FRACTION) -> np.ndarray:
-    """(N, K, G) central difference over ± ``fraction`` of each gain's SPEC §4 range (one-sided
+    """(N, K, G) central difference over ± ``fraction`` of each gain's SPEC §4 range (a
+    planner parameter's tuning range; one-sided
     where that would leave the range): the large-scale effect of a gain, informative also for
     the PIECEWISE_CONSTANT_METRICS whose derivative is 0."""
     if not 0.0 < fraction <= 0.5:
         raise ValueError(f"secant fraction = {fraction} is outside (0, 0.5]")
-    gain_names = check_gains(gains)
+    gain_names = check_gains(gains, config.planner)
     values = gain_vector(params, gain_names)
     columns = []
     for j, name in enumerate(gain_names):
-        lo, hi = GAIN_RANGES[name]
+        lo, hi = gain_map.param_range(name, config.planner)
         g = float(values[j])
         up, down = min(g + fraction * (hi - lo), hi), max(g - fraction * (hi - lo), lo)
         plus = metric_values(params, scenarios, values.at[j].set(up), config, gain_names)

@@ -10,7 +10,6 @@ from pathlib import Path
 import numpy as np
 
 from jaxslide.metrics import METRIC_UNITS
-from jaxslide.tune.gains import GAIN_UNITS
 from jaxslide.tune.sensitivity.study import KEY_METRICS, jsonable
 
 
@@ -57,7 +56,7 @@ def plot_heatmaps(report: dict, out_dir: Path, metrics=KEY_METRICS) -> list[Path
             ax.set_yticks(range(len(grid["speed_labels"])))
             ax.set_yticklabels(grid["speed_labels"], fontsize=7)
             ax.set_xlabel("impact angle γ₀ [rad]", fontsize=8)
-            unit = f"{METRIC_UNITS.get(metric, '')}/{GAIN_UNITS.get(gain, '')}"
+            unit = f"{METRIC_UNITS.get(metric, '')}/{report['units']['gains'].get(gain, '')}"
             ax.set_title(f"∂/∂ {gain} [{unit}]", fontsize=8)
             fig.colorbar(im, ax=ax, fraction=0.046, pad=0.04).ax.tick_params(labelsize=6)
         axes[0][0].set_ylabel("nominal speed")

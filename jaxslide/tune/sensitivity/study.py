@@ -19,7 +19,7 @@ from jaxslide.control.sliding_ds import SlidingDSGains
 from jaxslide.metrics import METRIC_NAMES, METRIC_UNITS, PIECEWISE_CONSTANT_METRICS
 from jaxslide.model.scenarios import BEHAVIOURS, PEDESTRIAN_TYPES, Scenarios
 from jaxslide.simulate import SimConfig, SimParams
-from jaxslide.tune.gains import GAIN_UNITS
+from jaxslide.tune.gains import unit_of
 from jaxslide.tune.sensitivity.fd_check import (DEFAULT_FD_SAMPLES, FD_TOLERANCE, agreement,
                                                 check_against_finite_differences)
 from jaxslide.tune.sensitivity.jacobian import (DEFAULT_GAINS, ELASTICITY_FLOOR,
@@ -125,7 +125,7 @@ def run_study(params: SimParams, scenarios: Scenarios, config: SimConfig, gains=
     ``jax.enable_x64``; "float32" runs the batch in float32 and adds ``float32_vs_float64``
     to the finite-difference report.
     """
-    gain_names = check_gains(gains)
+    gain_names = check_gains(gains, config.planner)
     if precision not in PRECISIONS:
         raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
     kwargs = dict(fd_samples=fd_samples, secant_fraction=secant_fraction,
@@ -181,6 +181,7 @@ def _study(params, scenarios, config, gain_names, *, fd_samples, secant_fraction
         "config": {"count": scenarios.size, "horizon": config.horizon,
                    "substeps": config.substeps, "latency_steps": config.latency_steps,
                    "estimator": config.estimator, "controller": params.controller.kind,
+                   "planner": config.planner,
                    "mode": params.controller.mode,
                    "temperature": float(params.controller.temperature),
                    "gains": dict(zip(gain_names, np.asarray(sens.gain_values, float).tolist())),
@@ -194,7 +195,7 @@ def _study(params, scenarios, config, gain_names, *, fd_samples, secant_fraction
                   "J * gain / metric",
         "metrics": list(names), "gains": list(gain_names),
         "units": {"metrics": {m: METRIC_UNITS.get(m, "") for m in names},
-                  "gains": {g: GAIN_UNITS.get(g, "") for g in gain_names}},
+                  "gains": {g: unit_of(g, config.planner) for g in gain_names}},
         "piecewise_constant_metrics": [m for m in names if m in PIECEWISE_CONSTANT_METRICS],
         "metric_mean": dict(zip(names, np.nanmean(np.asarray(sens.metrics, float), 0).tolist())),
         "summary": {kind: summary(v, names, gain_names) for kind, v in values.items()},
