@@ -28,18 +28,27 @@ rows; the report's ``ratios`` divide the batched rows by them (and MJX by planar
     python benchmarks/bench_sim.py --devices 2           # each batch split over 2 devices
     python benchmarks/bench_sim.py --backend planar,mjx --batches 256,1024 --horizon 1
     python benchmarks/bench_sim.py --crowd --batches 256,1024   # 8 pedestrians vs 1
+    python benchmarks/bench_sim.py --crowd --planners linear_ds,modulated_ds,vo_assist
 
-Crowd (``--crowd``): each backend's rows are timed twice per batch, one after the other, on
-the usual single-pedestrian scenarios (the rows above, unchanged) and on crowd scenarios with
-8 pedestrians: the ``[scenarios]`` table of ``configs/crowd.toml`` (Experiment B: the target,
-a screen, two crossers, two counter-flowing walkers, two standing bystanders), its count and
-seed replaced by the benchmark's. Same batches, horizon, workloads (forward and gradient, the
-same loss) and timing; the report's ``crowd`` holds the crowd rows and ``ratios`` their
-throughput over the single-pedestrian rows' (``<backend>_crowd_over_single``, forward and
-gradient per batch). The planner is the default linear DS, which sees no one, so the ratio is
-the physics' and the metrics' cost of 8 pedestrians (the simulation is branch-free: its cost
-depends on the shapes, not on where the pedestrians are). The crowd rows' peak memory is the
-process peak, the single rows' included.
+Crowd (``--crowd``): each backend's rows are timed per batch, one after the other, on the
+usual single-pedestrian scenarios (the rows above, unchanged: linear DS) and then, once per
+planner of ``--planners`` (default ``linear_ds``; any of :data:`jaxslide.stages.PLANNERS`:
+``linear_ds``, ``modulated_ds``, ``vo_assist``), on crowd scenarios with 8 pedestrians: the
+``[scenarios]`` table of ``configs/crowd.toml`` (Experiment B: the target, a screen, two
+crossers, two counter-flowing walkers, two standing bystanders), its count and seed replaced
+by the benchmark's. Same batches, horizon, workloads (forward and gradient, the same loss) and
+timing. Each planner's parameters (:func:`crowd_planner_params`): the crowd config's
+``[planner]`` table for the planner its ``[simulation]`` names (the table parametrises that
+planner only, as in ``jaxslide simulate``), else the defaults of the planner's
+``params_type``. The report's ``crowd`` holds the crowd rows per planner and ``ratios`` their
+throughput over the single-pedestrian row timed right before them
+(``<backend>_crowd_<planner>_over_single``, forward and gradient per batch); for
+``linear_ds`` also under the key of the reports before ``--planners``
+(``<backend>_crowd_over_single``, ``crowd.results``, ``backends.<b>.crowd_results``). The
+linear DS sees no one, so its ratio is the physics' and the metrics' cost of 8 pedestrians;
+the avoiding planners add their own cost per scenario-step (the simulation is branch-free:
+its cost depends on the shapes, not on where the pedestrians are). The crowd rows' peak
+memory is the process peak, the single rows' included.
 
 Timing: each function is compiled ahead of time (``lower().compile()``, timed as the compile
 time), called ``--warmup`` times (default once) to warm up, then called ``--repeats`` times
@@ -95,7 +104,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from jaxslide import stages  # noqa: E402
 from jaxslide.control.sliding_ds import ControllerParams  # noqa: E402
 from jaxslide.config.read import read_toml  # noqa: E402
-from jaxslide.config.run import scenario_config_from_dict  # noqa: E402
+from jaxslide.config.run import planner_from_dict, scenario_config_from_dict  # noqa: E402
+from jaxslide.validate import ConfigError  # noqa: E402
 from jaxslide.model.scenarios import ScenarioConfig, generate_scenarios  # noqa: E402
 from jaxslide.sharding import batch_mesh, shard_scenarios  # noqa: E402
 from jaxslide.simulate import SimConfig, SimParams, rollout, simulate  # noqa: E402
@@ -113,6 +123,8 @@ QUICK_C_COUNT, QUICK_C_HORIZON = 2, 0.1
 LONG_CALL_S = 10.0
 #: The crowd scenarios of ``--crowd``: this file's [scenarios] table (count and seed replaced).
 CROWD_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "crowd.toml"
+#: The crowd rows' planner when ``--planners`` is not given (and the single rows' always).
+DEFAULT_PLANNER = "linear_ds"
 
 
 # ---------------------------------------------------------------------------------------
@@ -260,9 +272,13 @@ def tuning_loss(sliding, params: SimParams, scenarios, config: SimConfig):
     return jnp.mean(per)
 
 
-def make_workloads(config: SimConfig, grad_config: SimConfig, forward_mode: str):
-    fwd_params = SimParams(controller=ControllerParams(mode=forward_mode))
-    grad_params = SimParams(controller=ControllerParams(mode="smooth"))
+def make_workloads(config: SimConfig, grad_config: SimConfig, forward_mode: str,
+                   planner=None):
+    """The forward and gradient parameters and functions; ``planner``: SimParams.planner
+    (None: the default linear DS), of the type of the planner the configs name."""
+    extra = {} if planner is None else {"planner": planner}
+    fwd_params = SimParams(controller=ControllerParams(mode=forward_mode), **extra)
+    grad_params = SimParams(controller=ControllerParams(mode="smooth"), **extra)
 
     def forward(params, scenarios):
         return simulate(params, scenarios, config).metrics
@@ -278,10 +294,10 @@ def make_workloads(config: SimConfig, grad_config: SimConfig, forward_mode: str)
     return fwd_params, grad_params, forward, gradient, single
 
 
-def sim_configs(args, backend: str):
-    """The forward and the gradient :class:`SimConfig` of ``backend``."""
+def sim_configs(args, backend: str, planner: str = DEFAULT_PLANNER):
+    """The forward and the gradient :class:`SimConfig` of ``backend`` and ``planner``."""
     common = {"horizon": args.horizon, "substeps": args.substeps,
-              "latency_steps": args.latency, "backend": backend}
+              "latency_steps": args.latency, "backend": backend, "planner": planner}
     return SimConfig(**common), SimConfig(**common, remat=args.remat)
 
 
@@ -323,6 +339,43 @@ def crowd_scenarios(count: int, seed: int):
     return generate_scenarios(scenario_config_from_dict(table))
 
 
+def crowd_planner_params(names, config_path: Path = CROWD_CONFIG) -> dict:
+    """``{name: (SimParams.planner, source)}`` for each planner name of ``names``: the
+    ``[planner]`` table of the crowd config for the planner its ``[simulation]`` names
+    (default ``linear_ds``; :func:`jaxslide.config.run.planner_from_dict`, which checks the
+    fields against that planner's type), else the defaults of the planner's ``params_type``.
+    ``source`` says which. Raises :class:`~jaxslide.validate.ConfigError` naming the file for
+    a bad table."""
+    data = read_toml(config_path)
+    simulation = data.get("simulation", {})
+    named = simulation.get("planner", DEFAULT_PLANNER) if isinstance(simulation, dict) \
+        else DEFAULT_PLANNER
+    table = data.get("planner")
+    out = {}
+    for name in names:
+        params_type = stages.get_planner(name).params_type
+        if table is not None and name == named:
+            try:
+                out[name] = (planner_from_dict(table, name),
+                             f"configs/{config_path.name} [planner]")
+            except ConfigError as e:
+                raise ConfigError(f"{config_path}: {e}") from None
+        else:
+            out[name] = (params_type(), f"defaults of {params_type.__name__}")
+    return out
+
+
+def planner_values(params) -> dict:
+    """The fields of a planner's parameter dataclass as JSON numbers (bool for a flag)."""
+    import dataclasses
+
+    out = {}
+    for f in dataclasses.fields(params):
+        v = getattr(params, f.name)
+        out[f.name] = v if isinstance(v, bool) else float(v)
+    return out
+
+
 def pedestrian_count(scenarios) -> int:
     """P of a scenario batch (its ``ped_position`` is (N, P, 2))."""
     return int(scenarios.ped_position.shape[1])
@@ -332,29 +385,39 @@ def bench_backend(args, backend: str, scen_all, crowd_all=None) -> dict:
     """The batched rows of one backend (and, for planar, the Python-loop baseline): a dict with
     ``results`` (one row per batch), ``largest_batch`` and, for planar, ``baseline``,
     ``baseline_steps_per_s`` and ``speedup_vs_baseline``. With ``crowd_all`` (crowd
-    scenarios) also ``crowd_results``: the same rows on them, each timed right after the
-    single-pedestrian row of its batch."""
+    scenarios) also ``crowd_results_by_planner``: ``{planner: rows}``, the same rows on them
+    with each planner of ``args.planners`` (parameters ``args.planner_params``), each batch's
+    timed right after the single-pedestrian row of that batch; and, where ``linear_ds`` is
+    one of them, ``crowd_results``: its rows (the key of the reports before ``--planners``)."""
     config, grad_config = sim_configs(args, backend)
     n_steps = config.steps(ControllerParams().time_step)
     fwd_params, grad_params, forward, gradient, single = make_workloads(
         config, grad_config, args.forward_mode)
     timing = {"repeats": args.repeats, "warmup": args.warmup, "long_call": args.long_call}
+    crowd_workloads = {}
+    if crowd_all is not None:
+        for name in args.planners:
+            crowd_workloads[name] = make_workloads(*sim_configs(args, backend, name),
+                                                   args.forward_mode,
+                                                   args.planner_params[name][0])[:4]
 
-    def rows_of(scenarios, b):
+    def rows_of(scenarios, b, workloads):
         scen = jax.block_until_ready(shard_scenarios(scenarios.take(slice(0, b)), args.mesh))
-        return bench_row(args, scen, b, n_steps, fwd_params, grad_params, forward, gradient,
-                         timing)
+        return bench_row(args, scen, b, n_steps, *workloads, timing)
 
-    results, crowd_results = [], []
+    results = []
+    by_planner = {name: [] for name in crowd_workloads}
     for b in sorted(set(args.batches)):
-        results.append(rows_of(scen_all, b))
+        results.append(rows_of(scen_all, b, (fwd_params, grad_params, forward, gradient)))
         _print_row(results[-1], "single" if crowd_all is not None else None)
-        if crowd_all is not None:
-            crowd_results.append(rows_of(crowd_all, b))
-            _print_row(crowd_results[-1], "crowd")
+        for name, workloads in crowd_workloads.items():
+            by_planner[name].append(rows_of(crowd_all, b, workloads))
+            _print_row(by_planner[name][-1], f"crowd {name}")
     out = {"results": results, "largest_batch": results[-1]["batch"]}
     if crowd_all is not None:
-        out["crowd_results"] = crowd_results
+        out["crowd_results_by_planner"] = by_planner
+        if DEFAULT_PLANNER in by_planner:
+            out["crowd_results"] = by_planner[DEFAULT_PLANNER]
     if backend != "planar":
         return out
 
@@ -505,7 +568,9 @@ def ratios(backends: dict, c_rows: dict | None) -> dict:
     """Throughput ratios, per batch: each backend other than planar over planar (forward and
     gradient), each backend's forward over each C row (the C rows have no gradient), and,
     where a backend has ``crowd_results`` (``--crowd``), its crowd rows over its
-    single-pedestrian rows (``<backend>_crowd_over_single``, forward and gradient)."""
+    single-pedestrian rows: ``<backend>_crowd_<planner>_over_single`` per planner of
+    ``crowd_results_by_planner``, and ``<backend>_crowd_over_single`` for ``crowd_results``
+    (the linear DS's rows, the key of the reports before ``--planners``)."""
     out = {}
     planar = backends.get("planar", {}).get("results", [])
     for name, bench in backends.items():
@@ -519,6 +584,8 @@ def ratios(backends: dict, c_rows: dict | None) -> dict:
         if "crowd_results" in bench:
             out[f"{name}_crowd_over_single"] = paired_ratios(bench["crowd_results"],
                                                              bench["results"])
+        for planner, rows in bench.get("crowd_results_by_planner", {}).items():
+            out[f"{name}_crowd_{planner}_over_single"] = paired_ratios(rows, bench["results"])
     return out
 
 
@@ -530,14 +597,17 @@ def run(args, scen_all, crowd_all=None) -> dict:
     """Every backend's rows (:func:`bench_backend`) under the report's schema: the first
     backend's ``results`` (and planar's baseline) at the top level as in the planar-only
     benchmark, every backend's under ``backends``. With ``crowd_all`` each backend's entry
-    has its ``crowd_results`` too, and the report a ``crowd`` entry: the crowd scenarios'
-    source, both pedestrian counts and the first backend's crowd rows."""
+    has its crowd rows too, and the report a ``crowd`` entry: the crowd scenarios' source,
+    both pedestrian counts, the planners with their parameters and the first backend's
+    crowd rows per planner (``results_by_planner``; ``planner`` and ``results``: the linear
+    DS's, where it was timed, as in the reports before ``--planners``)."""
     config, grad_config = sim_configs(args, args.backend[0])
     n_steps = config.steps(ControllerParams().time_step)
     backends = {}
     for name in args.backend:
         print(f"backend {name}:", flush=True)
-        print(("case    " if crowd_all is not None else "") + _HEADER, flush=True)
+        print((f"{'case':<{LABEL_WIDTH}} " if crowd_all is not None else "") + _HEADER,
+              flush=True)
         backends[name] = bench_backend(args, name, scen_all, crowd_all)
     first = backends[args.backend[0]]
     report = {
@@ -579,9 +649,14 @@ def run(args, scen_all, crowd_all=None) -> dict:
                          f"seed replaced by the benchmark's",
             "pedestrians": pedestrian_count(crowd_all),
             "single_pedestrians": pedestrian_count(scen_all),
-            "planner": config.planner,
-            "results": first["crowd_results"],
+            "single_planner": config.planner,
+            "planners": list(args.planners),
+            "planner_params": {name: {"source": source, "values": planner_values(p)}
+                               for name, (p, source) in args.planner_params.items()},
+            "results_by_planner": first["crowd_results_by_planner"],
         }
+        if "crowd_results" in first:
+            report["crowd"].update(planner=DEFAULT_PLANNER, results=first["crowd_results"])
     if "planar" in backends:
         planar = backends["planar"]
         report.update(baseline=planar["baseline"],
@@ -598,16 +673,21 @@ _HEADER = (f"{'batch':>6} {'fwd steps/s':>12} {'grad steps/s':>13} {'fwd compile
            f"{'grad compile':>13} {'peak MB':>9}")
 
 
+#: Width of the first column of the crowd table (single, crowd <planner>).
+LABEL_WIDTH = len("crowd modulated_ds")
+
+
 def _fmt(x, spec):
     return "-" if x is None else format(x, spec)
 
 
 def _print_row(row, label: str | None = None):
-    """One row of the table; ``label`` (``--crowd``: single or crowd) in a first column."""
+    """One row of the table; ``label`` (``--crowd``: single or crowd <planner>) in a first
+    column."""
     def seconds(x):
         return f"{'-':>12}" if x is None else f"{x:11.2f}s"
 
-    print(("" if label is None else f"{label:<7} ")
+    print(("" if label is None else f"{label:<{LABEL_WIDTH}} ")
           + f"{row['batch']:>6} {_fmt(row['forward_steps_per_s'], '12.3e')} "
           f"{_fmt(row['grad_steps_per_s'], '13.3e'):>13} {seconds(row['compile_s'])} "
           f"{seconds(row.get('grad_compile_s')):>13} {_fmt(row['peak_memory_mb'], '9.0f')}",
@@ -617,9 +697,11 @@ def _print_row(row, label: str | None = None):
 def _print_summary(report: dict) -> None:
     crowd = report.get("crowd")
     if crowd is not None:
+        sources = "; ".join(f"{k}: {v['source']}" for k, v in crowd["planner_params"].items())
         print(f"crowd: {crowd['pedestrians']} pedestrians per scenario ({crowd['scenarios']}) "
-              f"against {crowd['single_pedestrians']}; crowd_over_single = crowd throughput "
-              f"/ single-pedestrian throughput")
+              f"against {crowd['single_pedestrians']}; planners ({sources}); "
+              f"crowd_<planner>_over_single = crowd throughput / single-pedestrian (linear DS) "
+              f"throughput")
     if "baseline" in report:
         b = report["baseline"]
         print(f"baseline (Python loop over {b['scenarios']} jitted single-scenario planar "
@@ -691,6 +773,13 @@ def parse_args(argv=None):
                     help="also time every batch on crowd scenarios with 8 pedestrians "
                          f"(configs/{CROWD_CONFIG.name}'s [scenarios]) right after the "
                          "single-pedestrian row, and report crowd / single throughput")
+    ap.add_argument("--planners", type=lambda s: [x.strip() for x in s.split(",") if x.strip()],
+                    default=None,
+                    help=f"with --crowd: comma-separated planners the crowd rows are timed "
+                         f"with, once each, from {sorted(stages.PLANNERS)} (default "
+                         f"{DEFAULT_PLANNER}; parameters: configs/{CROWD_CONFIG.name}'s "
+                         f"[planner] for the planner its [simulation] names, else the "
+                         f"planner's defaults)")
     ap.add_argument("--quick", action="store_true",
                     help="smoke run: batches 1,64, horizon 0.5 s, 2 repeats, 8 baseline "
                          f"scenarios, C rows {QUICK_C_COUNT} scenarios of {QUICK_C_HORIZON} s")
@@ -710,6 +799,21 @@ def parse_args(argv=None):
                  f"list of {stages.backend_names()}")
     if len(set(args.backend)) != len(args.backend):
         ap.error(f"--backend {','.join(args.backend)!r}: a backend is named twice")
+    if args.planners is not None and not args.crowd:
+        ap.error(f"--planners {','.join(args.planners)!r}: only used with --crowd (the "
+                 f"single-pedestrian rows always run the {DEFAULT_PLANNER} planner)")
+    args.planners = [DEFAULT_PLANNER] if args.planners is None else args.planners
+    unknown = [p for p in args.planners if p not in stages.PLANNERS]
+    if not args.planners or unknown:
+        ap.error(f"--planners {','.join(args.planners)!r}: "
+                 f"{'unknown ' + ', '.join(unknown) if unknown else 'empty'}; give a comma "
+                 f"list of {sorted(stages.PLANNERS)}")
+    if len(set(args.planners)) != len(args.planners):
+        ap.error(f"--planners {','.join(args.planners)!r}: a planner is named twice")
+    try:
+        args.planner_params = crowd_planner_params(args.planners) if args.crowd else {}
+    except (ConfigError, OSError) as e:
+        ap.error(f"--crowd: {e}")
     args.mesh = batch_mesh(jax.devices()[:args.devices])
     q = args.quick
     if args.batches is None:

@@ -90,20 +90,44 @@ def test_bench_sim_mjx_quick_times_mjx_and_the_c_rows(tmp_path):
 
 
 def test_bench_sim_crowd_quick_times_8_pedestrians_against_1(tmp_path):
-    """``--crowd --quick``: each batch timed on the single-pedestrian scenarios and on
-    configs/crowd.toml's crowd scenarios (8 pedestrians), same batches and horizon; the ratios
-    are the crowd rows' throughput over the single rows'. Gradient off (its two compiles
-    triple the run; the JSON run covers it, the gradient ratio is checked by hand below)."""
+    """``--crowd --quick --planners linear_ds,modulated_ds``: each batch timed on the
+    single-pedestrian scenarios and on configs/crowd.toml's crowd scenarios (8 pedestrians)
+    with each planner, same batches and horizon; the ratios are each planner's crowd rows'
+    throughput over the single rows', the linear DS's also under the key of the reports before
+    --planners. Gradient off (its compiles triple the run; the JSON run covers it, the
+    gradient ratio is checked by hand below)."""
+    from jaxslide.control.modulated_ds import ModulatedDS
+
     out = tmp_path / "bench_crowd.json"
     proc = run_benchmark("bench_sim.py", "--crowd", "--quick", "--batches", 3, "--horizon",
-                         0.1, "--repeats", 1, "--baseline-count", 2, "--no-grad", "--json", out)
+                         0.1, "--repeats", 1, "--baseline-count", 2, "--no-grad",
+                         "--planners", "linear_ds,modulated_ds", "--json", out)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     report = json.loads(out.read_text())
     crowd = report["crowd"]
     assert (crowd["pedestrians"], crowd["single_pedestrians"]) == (8, 1)
     assert "crowd.toml" in crowd["scenarios"] and crowd["planner"] == "linear_ds"
+    assert crowd["planners"] == ["linear_ds", "modulated_ds"]
+    assert crowd["single_planner"] == "linear_ds"
+    # configs/crowd.toml has no [planner] table: each planner's defaults, all recorded.
+    mds = crowd["planner_params"]["modulated_ds"]
+    assert mds["source"] == "defaults of ModulatedDS"
+    assert mds["values"]["safety_margin"] == ModulatedDS().safety_margin
+    assert mds["values"]["tail_effect"] is False
     planar = report["backends"]["planar"]
-    assert crowd["results"] == planar["crowd_results"]
+    assert crowd["results"] == planar["crowd_results"] \
+        == planar["crowd_results_by_planner"]["linear_ds"]
+    assert crowd["results_by_planner"] == planar["crowd_results_by_planner"]
+    avoiding = crowd["results_by_planner"]["modulated_ds"]
+    assert [r["batch"] for r in avoiding] == [3] and avoiding[0]["forward_steps_per_s"] > 0
+    # The avoiding planner's rows are its own: another compile, another time.
+    assert avoiding[0]["forward_s"] != crowd["results"][0]["forward_s"]
+    (mds_ratio,) = report["ratios"]["planar_crowd_modulated_ds_over_single"]
+    np.testing.assert_allclose(mds_ratio["forward"], avoiding[0]["forward_steps_per_s"]
+                               / report["results"][0]["forward_steps_per_s"], rtol=RATE_RTOL)
+    assert report["ratios"]["planar_crowd_linear_ds_over_single"] \
+        == report["ratios"]["planar_crowd_over_single"]
+    assert "crowd modulated_ds" in proc.stdout
     assert [r["batch"] for r in crowd["results"]] == [r["batch"] for r in report["results"]] \
         == [3]
     assert report["config"]["control_steps"] == 20
@@ -135,6 +159,66 @@ def test_bench_sim_crowd_ratios_by_hand():
         {"batch": 8, "forward": 0.5, "grad": 0.2}, {"batch": 16, "forward": 0.2, "grad": None}]}
     del backends["planar"]["crowd_results"]
     assert ratios(backends, None) == {}  # without --crowd: no crowd ratio
+    # One ratio per planner, each over the same single-pedestrian rows.
+    backends["planar"]["crowd_results_by_planner"] = {
+        "vo_assist": [row(8, 25.0, 1.0)], "modulated_ds": [row(16, 100.0, 5.0)]}
+    assert ratios(backends, None) == {
+        "planar_crowd_vo_assist_over_single": [{"batch": 8, "forward": 0.25, "grad": 0.1}],
+        "planar_crowd_modulated_ds_over_single": [{"batch": 16, "forward": 0.5,
+                                                   "grad": 0.25}]}
+
+
+def test_bench_sim_refuses_bad_planner_flags_before_any_work(capsys):
+    """--planners: unknown, empty, repeated, or without --crowd; each refused by the parser
+    (before any scenario is drawn) naming the flag, the value and the choices."""
+    import pytest
+
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    from bench_sim import parse_args
+
+    for argv, message in (
+            (["--crowd", "--planners", "linear_ds,bogus"], "--planners 'linear_ds,bogus': "
+             "unknown bogus; give a comma list of ['linear_ds', 'modulated_ds', 'vo_assist']"),
+            (["--crowd", "--planners", ","], "--planners '': empty"),
+            (["--crowd", "--planners", "vo_assist,vo_assist"], "a planner is named twice"),
+            (["--planners", "vo_assist"], "--planners 'vo_assist': only used with --crowd")):
+        with pytest.raises(SystemExit) as exit_:
+            parse_args(argv)
+        assert exit_.value.code == 2
+        assert message in capsys.readouterr().err, argv
+    args = parse_args(["--crowd", "--planners", "vo_assist, linear_ds"])
+    assert args.planners == ["vo_assist", "linear_ds"]
+    assert set(args.planner_params) == {"vo_assist", "linear_ds"}
+
+
+def test_bench_sim_crowd_planner_params_from_the_planner_table(tmp_path):
+    """A crowd config's [planner] table sets the parameters of the planner its [simulation]
+    names (checked against that planner's fields); the other planners keep their
+    defaults; a bad field is an error naming the file and the field."""
+    import pytest
+
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    from bench_sim import crowd_planner_params
+
+    from jaxslide.control.linear_ds import LinearDS
+    from jaxslide.control.modulated_ds import ModulatedDS
+    from jaxslide.control.velocity_obstacle import VOAssist
+    from jaxslide.validate import ConfigError
+
+    config = tmp_path / "crowd.toml"
+    config.write_text('[simulation]\nplanner = "modulated_ds"\n'
+                      '[planner]\nsafety_margin = 0.25\nreactivity = 2\n')
+    out = crowd_planner_params(["modulated_ds", "vo_assist", "linear_ds"], config)
+    assert out["modulated_ds"] == (ModulatedDS(safety_margin=0.25, reactivity=2.0),
+                                   "configs/crowd.toml [planner]")
+    assert out["vo_assist"] == (VOAssist(), "defaults of VOAssist")
+    assert out["linear_ds"] == (LinearDS(), "defaults of LinearDS")
+    # Without [simulation] planner the table is the linear DS's.
+    config.write_text("[planner]\ngain = 0.5\n")
+    assert crowd_planner_params(["linear_ds"], config)["linear_ds"][0] == LinearDS(gain=0.5)
+    config.write_text("[planner]\nsafety_margin = 0.25\n")
+    with pytest.raises(ConfigError, match="crowd.toml.*safety_margin"):
+        crowd_planner_params(["linear_ds"], config)
 
 
 def test_bench_sim_refuses_bad_backend_flags_before_any_work():
