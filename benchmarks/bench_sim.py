@@ -105,10 +105,10 @@ from jaxslide import stages  # noqa: E402
 from jaxslide.control.sliding_ds import ControllerParams  # noqa: E402
 from jaxslide.config.read import read_toml  # noqa: E402
 from jaxslide.config.run import planner_from_dict, scenario_config_from_dict  # noqa: E402
-from jaxslide.validate import ConfigError  # noqa: E402
 from jaxslide.model.scenarios import ScenarioConfig, generate_scenarios  # noqa: E402
 from jaxslide.sharding import batch_mesh, shard_scenarios  # noqa: E402
 from jaxslide.simulate import SimConfig, SimParams, rollout, simulate  # noqa: E402
+from jaxslide.validate import ConfigError  # noqa: E402
 
 DEFAULT_BATCHES = (1, 64, 1024, 4096)
 QUICK_BATCHES = (1, 64)

@@ -177,8 +177,8 @@ def test_bench_sim_refuses_bad_planner_flags_before_any_work(capsys):
     from bench_sim import parse_args
 
     for argv, message in (
-            (["--crowd", "--planners", "linear_ds,bogus"], "--planners 'linear_ds,bogus': "
-             "unknown bogus; give a comma list of ['linear_ds', 'modulated_ds', 'vo_assist']"),
+            (["--crowd", "--planners", "linear_ds,bogus"], ("--planners 'linear_ds,bogus': "
+             "unknown bogus; give a comma list of ['linear_ds', 'modulated_ds', 'vo_assist']")),
             (["--crowd", "--planners", ","], "--planners '': empty"),
             (["--crowd", "--planners", "vo_assist,vo_assist"], "a planner is named twice"),
             (["--planners", "vo_assist"], "--planners 'vo_assist': only used with --crowd")):
