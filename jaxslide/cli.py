@@ -621,7 +621,7 @@ def _render(args) -> int:
     from jaxslide import render
 
     done = render.render(args.run, args.scenario, args.out, fps=args.fps, horizon=args.horizon,
-                         renderer=args.renderer)
+                         renderer=args.renderer, crop=args.crop)
     frames = done.frames
     print(f"scenario {args.scenario} of {args.run}: {len(frames.period)} frames at {args.fps} "
           f"fps over {frames.time[-1]:.2f} s, contact in {int(frames.in_contact.any(1).sum())}, "
@@ -631,7 +631,7 @@ def _render(args) -> int:
 
 
 def _add_render_parser(sub) -> None:
-    from jaxslide.render import DEFAULT_FPS, RENDERERS
+    from jaxslide.render import CROP_REACH, CROPS, DEFAULT_CROP, DEFAULT_FPS, RENDERERS
 
     r = sub.add_parser(
         "render", help="animate one scenario of a simulate or tune run (MuJoCo or top view)",
@@ -656,6 +656,15 @@ def _add_render_parser(sub) -> None:
                    help="mujoco: MuJoCo's offscreen renderer (an error where no GL backend "
                         "works); topview: the matplotlib top view; auto (default): mujoco "
                         "where it works, else the top view, saying why")
+    r.add_argument("--crop", default=DEFAULT_CROP, metavar="|".join(CROPS),
+                   help=f"the top view's limits: full: everything at every frame (every "
+                        f"pedestrian, the attractor); auto (default): the robot's path and "
+                        f"the pedestrians while within {CROP_REACH:g} m of it. Auto by "
+                        f"default because a crowd run's crossers and counter-flowing walkers "
+                        f"start up to 7 m aside and 13 m ahead, which makes the full view "
+                        f"some 15 m wide and the robot and its contact a few pixels; with one "
+                        f"pedestrian near the path both views are nearly the same. (The "
+                        f"MuJoCo camera follows the robot either way.)")
     r.set_defaults(func=_render, out_is_file=True)
 
 

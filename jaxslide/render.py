@@ -19,6 +19,18 @@ robot (length ∝ f_n, :data:`FORCE_ARROW_SCALE`, its scale in the legend); the 
 axle so far; the attractor; and a text box with t, v, ω, F_c (the summed normal contact
 force) against the force limit F_n, and γ.
 
+The top view's limits are fixed for the whole animation (:func:`scene_of`, the command's
+``--crop``): ``full`` holds everything drawn at every frame (the robot along its path, every
+pedestrian at every frame, the attractor, the arrows); ``auto`` (the default) holds the robot
+along its path, the arrows, and each pedestrian (and the attractor) only while its centre is
+within :data:`CROP_REACH` of the robot's path. In a crowd run (``configs/crowd.toml``) the
+crossers start up to about 7 m to the side and the counter-flowing walkers 13 m ahead, so the
+full view is some 15 m across and the robot and the contact are a few pixels; the bystanders
+within reach of the path, the target and the screen stay in the auto view. In a
+single-pedestrian run the pedestrian is near the path, so auto differs from full only by an
+attractor (or a pedestrian's far start) more than :data:`CROP_REACH` from the path. The
+title names the planner when it is not the linear DS (``[simulation] planner``).
+
 Two renderers draw the same :class:`Frames` through the same matplotlib writers (``renderer``
 of :func:`render`, the command's ``--renderer``): ``topview``, this module's
 :func:`draw_frame`, and ``mujoco``, MuJoCo's offscreen renderer of the MJX backend's MJCF
@@ -60,6 +72,16 @@ VIEW_MARGIN = 0.3
 #: Width of the view, of the side column (legend and text box) [in], the view's height range
 #: [in] (it follows the scene's aspect within it) and the frames' resolution [dots per inch].
 VIEW_WIDTH, SIDE_WIDTH, VIEW_HEIGHTS, DPI = 6.0, 2.6, (2.5, 6.0), 100
+#: The ``--crop`` choices (see the module docstring) and the default.
+CROPS, DEFAULT_CROP = ("auto", "full"), "auto"
+#: ``--crop auto``: a pedestrian (or the attractor) counts towards the view limits at the
+#: frames where its centre lies within this distance of the robot's axle path [m]. 2 m holds
+#: the crowd family's bystanders and walkers beside the path (lateral offsets 0.8–1.6 m,
+#: CROWD_LATERAL_RANGE; the adversary 1.0–1.4 m, ADVERSARY_SIDE_RANGE) and any pedestrian
+#: that can reach the robot within about 2 s.
+CROP_REACH = 2.0
+#: The planner a title does not name (the default of ``[simulation] planner``).
+DEFAULT_PLANNER = "linear_ds"
 
 
 class RunSource(NamedTuple):
@@ -252,16 +274,58 @@ class Scene:
     title: str
 
 
+def check_crop(crop: str) -> str:
+    """``crop`` if it is one of :data:`CROPS`, else ValueError naming the flag and the
+    choices."""
+    if crop not in CROPS:
+        raise ValueError(f"--crop {crop}: expected one of {', '.join(CROPS)}")
+    return crop
+
+
+def distance_to_path(points, path) -> np.ndarray:
+    """(...,) distance [m] of each of ``points`` (..., 2) to the polyline ``path`` (T, 2)
+    (T ≥ 1; one point: the distance to it). Memory: one (points, T) array per call, so the
+    caller passes one pedestrian's frames at a time."""
+    q = np.asarray(points, float)
+    path = np.asarray(path, float)
+    flat = q.reshape(-1, 2)
+    if len(path) == 1:
+        return np.linalg.norm(flat - path[0], axis=-1).reshape(q.shape[:-1])
+    a, ab = path[:-1], np.diff(path, axis=0)                          # (S, 2)
+    length_sq = np.sum(ab * ab, -1)                                   # (S,)
+    rel = flat[:, None, :] - a[None]                                  # (Q, S, 2)
+    t = np.clip(np.sum(rel * ab, -1) / np.where(length_sq > 0, length_sq, 1.0), 0.0, 1.0)
+    gap = rel - t[..., None] * ab
+    return np.sqrt(np.sum(gap * gap, -1).min(1)).reshape(q.shape[:-1])
+
+
 def scene_of(frames: Frames, radius: float, offset: float, ped_radius, attractor,
-             force_limit: float, title: str) -> Scene:
-    """The :class:`Scene` whose fixed view holds the robot's circle along the whole path,
-    every pedestrian at every frame, the attractor and every arrow, widened to an aspect
-    (height / width) whose height at :data:`VIEW_WIDTH` lies within :data:`VIEW_HEIGHTS`."""
+             force_limit: float, title: str, crop: str = "full") -> Scene:
+    """The :class:`Scene` whose fixed view holds the robot's circle along the whole path and
+    every arrow, and, with ``crop="full"``, every pedestrian at every frame and the
+    attractor; with ``crop="auto"`` each pedestrian only at the frames where its centre lies
+    within :data:`CROP_REACH` of the axle path, and the attractor only if it does (the path
+    taken as the polyline through the frames' axle points and the last one). Widened to an
+    aspect (height / width) whose height at :data:`VIEW_WIDTH` lies within
+    :data:`VIEW_HEIGHTS`."""
+    check_crop(crop)
     reach = offset + radius
-    boxes = [frames.path - reach, frames.path + reach,
-             (frames.ped_position - np.asarray(ped_radius)[None, :, None]).reshape(-1, 2),
-             (frames.ped_position + np.asarray(ped_radius)[None, :, None]).reshape(-1, 2),
-             (frames.contact_point - frames.arrow).reshape(-1, 2), np.asarray(attractor)[None]]
+    ped_radius = np.asarray(ped_radius, float)
+    attractor = np.asarray(attractor, float)
+    centres = np.asarray(frames.ped_position, float)                  # (F, P, 2)
+    shown = np.ones(centres.shape[:2], bool)
+    attractor_shown = True
+    if crop == "auto":
+        last = len(frames.path) - 1
+        polyline = frames.path[np.unique(np.append(np.asarray(frames.period), last))]
+        shown = np.stack([distance_to_path(centres[:, j], polyline) <= CROP_REACH
+                          for j in range(centres.shape[1])], -1)
+        attractor_shown = bool(distance_to_path(attractor, polyline) <= CROP_REACH)
+    peds = np.broadcast_to(ped_radius[None, :, None], centres.shape)
+    boxes = [frames.path - reach, frames.path + reach, (centres - peds)[shown],
+             (centres + peds)[shown], (frames.contact_point - frames.arrow).reshape(-1, 2)]
+    if attractor_shown:
+        boxes.append(attractor[None])
     pts = np.concatenate(boxes, 0)
     lo, hi = pts.min(0) - VIEW_MARGIN, pts.max(0) + VIEW_MARGIN
     # Widen one range, about its middle, to the view's aspect (its height clamped).
@@ -270,8 +334,8 @@ def scene_of(frames: Frames, radius: float, offset: float, ped_radius, attractor
                  VIEW_HEIGHTS[1]) / VIEW_WIDTH
     grow = np.maximum(np.array([size[1] / aspect, size[0] * aspect]) - size, 0.0) / 2
     lo, hi = lo - grow, hi + grow
-    return Scene(radius=float(radius), offset=float(offset), ped_radius=np.asarray(ped_radius),
-                 attractor=np.asarray(attractor), force_limit=float(force_limit),
+    return Scene(radius=float(radius), offset=float(offset), ped_radius=ped_radius,
+                 attractor=attractor, force_limit=float(force_limit),
                  limits=(float(lo[0]), float(hi[0]), float(lo[1]), float(hi[1])), title=title)
 
 
@@ -363,11 +427,13 @@ def _title(run_dir, index: int, source: RunSource, scenarios) -> str:
     from jaxslide.model.scenarios import BEHAVIOURS, PEDESTRIAN_TYPES
 
     ctrl = source.run.params.controller
+    planner = source.run.sim.planner
     return (f"{run_dir}: scenario {index}, {BEHAVIOURS[int(scenarios.behaviour[0])]} "
             f"{PEDESTRIAN_TYPES[int(scenarios.ped_type[0, 0])]}, "
             f"{float(scenarios.nominal_speed[0]):.2f} m/s, "
             f"γ₀ = {float(scenarios.impact_angle[0]):+.2f} rad\n"
-            f"{ctrl.kind} ({ctrl.mode}), {source.gains}")
+            + ("" if planner == DEFAULT_PLANNER else f"planner {planner}, ")
+            + f"{ctrl.kind} ({ctrl.mode}), {source.gains}")
 
 
 def figure_size(scene: Scene) -> tuple[float, float]:
@@ -418,12 +484,14 @@ class Rendered(NamedTuple):
 
 
 def render(run_dir: str | Path, scenario: int, out: str | Path, fps: int = DEFAULT_FPS,
-           horizon: float | None = None, renderer: str = "auto") -> Rendered:
+           horizon: float | None = None, renderer: str = "auto",
+           crop: str = DEFAULT_CROP) -> Rendered:
     """Re-simulate scenario ``scenario`` of the run folder ``run_dir`` (``horizon`` [s]
     replacing the run's; None: the run's) and write its animation at ``fps`` frames per
     second to ``out`` (.gif, or .mp4 with ffmpeg), drawn by ``renderer`` (one of
-    :data:`RENDERERS`: :func:`choose_renderer`). Every input, and whether the renderer
-    asked for can run, is checked before the simulation."""
+    :data:`RENDERERS`: :func:`choose_renderer`), the top view's limits by ``crop`` (one of
+    :data:`CROPS`: :func:`scene_of`; the MuJoCo camera follows the robot either way). Every
+    input, and whether the renderer asked for can run, is checked before the simulation."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -431,6 +499,7 @@ def render(run_dir: str | Path, scenario: int, out: str | Path, fps: int = DEFAU
     from matplotlib import animation
 
     writer_name = check_out(out)
+    check_crop(crop)
     source = load_run(run_dir)
     sim = check_request(source, scenario, fps, horizon)
     drawer = choose_renderer(renderer)
@@ -443,7 +512,7 @@ def render(run_dir: str | Path, scenario: int, out: str | Path, fps: int = DEFAU
     scene = scene_of(frames, radius, offset, np.asarray(scenarios.ped_radius[0]),
                      np.asarray(scenarios.attractor[0]),
                      float(run.params.controller.sliding.force_limit),
-                     _title(run_dir, scenario, source, scenarios))
+                     _title(run_dir, scenario, source, scenarios), crop=crop)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     writer = animation.writers[writer_name](fps=fps)

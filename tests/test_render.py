@@ -14,6 +14,7 @@ import json
 import math
 import os
 import types
+from pathlib import Path
 
 import jax
 import matplotlib
@@ -222,6 +223,101 @@ def test_tune_folder_renders_the_tuned_gains(run, tmp_path):
     assert done.scene.force_limit == TUNED["force_limit"]
 
 
+def test_distance_to_path_by_hand():
+    path = np.array([[0.0, 0.0], [2.0, 0.0], [2.0, 2.0]])  # an L
+    points = np.array([[1.0, 1.0], [3.0, 3.0], [-1.0, 0.0], [1.5, -0.5], [2.0, 1.0]])
+    np.testing.assert_allclose(rd.distance_to_path(points, path),
+                               [1.0, math.sqrt(2.0), 1.0, 0.5, 0.0], atol=1e-12)
+    np.testing.assert_allclose(rd.distance_to_path(points[:2], path[:1]),
+                               [math.sqrt(2.0), math.sqrt(18.0)], atol=1e-12)
+    # A repeated point (a robot standing still) is a zero-length segment, not a division by 0.
+    np.testing.assert_allclose(rd.distance_to_path([[0.0, 1.0]], path[[0, 0, 1]]), [1.0])
+
+
+#: Made-up crowd of the crop test: 25 frames, the robot driving 4.8 m along +x; a bystander
+#: 1 m beside the path, one 8 m aside, and a crosser walking through the path from y = -6 m to
+#: +6 m at x = 2 m (0.5 m per frame: at |y| = 2 m, CROP_REACH, exactly at frames 8 and 16).
+CROP_FRAMES, CROP_PED_RADIUS = 25, 0.2
+
+
+def _crop_frames():
+    n = CROP_FRAMES
+    x = np.linspace(0.0, 4.8, n)
+    pose = np.stack([x, np.zeros(n), np.zeros(n)], -1)
+    crosser = np.stack([np.full(n, 2.0), np.linspace(-6.0, 6.0, n)], -1)
+    peds = np.stack([np.tile([2.0, 1.0], (n, 1)), np.tile([3.0, 8.0], (n, 1)), crosser], 1)
+    return _made_up_frames(pose, peds, np.zeros((n, 3)), np.zeros((n, 3)))
+
+
+def test_crop_auto_holds_the_path_and_the_pedestrians_near_it():
+    """``crop="auto"``: the limits by hand (the robot's circle along the path, the near
+    bystander, the crosser only while within CROP_REACH of the path, the attractor on the
+    path; no widening at this aspect); the far bystander and a far attractor left out.
+    ``crop="full"`` (the default of scene_of, today's view) holds them."""
+    assert rd.CROP_REACH == 2.0  # the expected limits below are worked out for 2 m
+    frames, geo = _crop_frames()
+    radius = np.full(3, CROP_PED_RADIUS)
+    reach, m = geo.offset + geo.radius, rd.VIEW_MARGIN
+
+    def scene(attractor, crop):
+        return rd.scene_of(frames, geo.radius, geo.offset, radius, np.array(attractor), 45.0,
+                           "t", crop=crop)
+
+    auto = scene([4.8, 0.0], "auto")
+    expected = (-reach - m, 4.8 + reach + m, -2.0 - CROP_PED_RADIUS - m,
+                2.0 + CROP_PED_RADIUS + m)
+    np.testing.assert_allclose(auto.limits, expected, atol=GEOMETRY_TOLERANCE)
+    # An attractor 15 m beyond the path's end does not widen the auto view.
+    np.testing.assert_allclose(scene([20.0, 0.0], "auto").limits, expected,
+                               atol=GEOMETRY_TOLERANCE)
+    full = scene([20.0, 0.0], "full")
+    _, x1, y0, y1 = full.limits
+    assert x1 >= 20.0 + m and y1 >= 8.0 + CROP_PED_RADIUS + m and y0 <= -6.0 - m
+    default = rd.scene_of(frames, geo.radius, geo.offset, radius, np.array([20.0, 0.0]), 45.0,
+                          "t")
+    assert default.limits == full.limits
+    with pytest.raises(ValueError, match="--crop tight: expected one of auto, full"):
+        scene([4.8, 0.0], "tight")
+
+
+def test_crowd_run_title_names_the_planner_and_auto_crops(run, tmp_path):
+    """A crowd run (configs/crowd.toml's tables, 1 scenario of 1 s, the modulated DS): the
+    title names the planner (the linear-DS run's does not); the default crop's view holds the
+    robot's path and every pedestrian sample within CROP_REACH of it, and is smaller than the
+    full view, which leaves out none of the crowd's far walkers."""
+    source = read_toml(Path(__file__).resolve().parents[1] / "configs" / "crowd.toml")
+    source["scenarios"].update(count=1)
+    source["simulation"].update(horizon=1.0, planner="modulated_ds")
+    folder = tmp_path / "crowd"
+    folder.mkdir()
+    (folder / "config.json").write_text(json.dumps({"source": source}))
+    done = rd.render(folder, 0, tmp_path / "crowd.gif", fps=4, renderer="topview")
+    assert "planner modulated_ds, sliding_ds (exact)" in done.scene.title
+    assert "planner" not in run.done.scene.title
+    frames, scene = done.frames, done.scene
+    assert frames.ped_position.shape[1] == 8
+    x0, x1, y0, y1 = scene.limits
+    reach = scene.offset + scene.radius
+
+    def inside(points, pad):
+        points = np.asarray(points).reshape(-1, 2)
+        return ((points[:, 0] - pad >= x0 - 1e-9) & (points[:, 0] + pad <= x1 + 1e-9)
+                & (points[:, 1] - pad >= y0 - 1e-9) & (points[:, 1] + pad <= y1 + 1e-9))
+
+    assert inside(frames.path, reach).all()
+    polyline = frames.path[np.unique(np.append(frames.period, len(frames.path) - 1))]
+    for j in range(8):
+        near = rd.distance_to_path(frames.ped_position[:, j], polyline) <= rd.CROP_REACH
+        assert inside(frames.ped_position[near, j], scene.ped_radius[j]).all(), j
+    full = rd.scene_of(frames, scene.radius, scene.offset, scene.ped_radius, scene.attractor,
+                       scene.force_limit, scene.title, crop="full")
+    f0, f1, g0, g1 = full.limits
+    assert (f1 - f0) * (g1 - g0) > 4 * (x1 - x0) * (y1 - y0)
+    assert not inside(frames.ped_position, 0.0).all()  # someone is out of the auto view
+    assert f0 <= frames.ped_position[..., 0].min() and f1 >= frames.ped_position[..., 0].max()
+    assert g0 <= frames.ped_position[..., 1].min() and g1 >= frames.ped_position[..., 1].max()
+
+
 def _refused(argv, capsys, message):
     assert main(argv) == 2
     err = capsys.readouterr().err
@@ -264,6 +360,8 @@ def test_bad_inputs_are_refused_before_any_work(run, tmp_path, capsys, no_simula
                  f"--fps {fps}: expected an integer in [1, 200]")
     _refused(["render", folder, "--scenario", "0", "--out", gif, "--horizon", "0.001"], capsys,
              "--horizon: simulation.horizon")
+    _refused(["render", folder, "--scenario", "0", "--out", gif, "--crop", "bogus"], capsys,
+             "--crop bogus: expected one of auto, full")
     assert not (tmp_path / "x.gif").exists()
 
 
