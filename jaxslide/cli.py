@@ -40,7 +40,9 @@ def _experiment_paper_speeds(args) -> int:
                   for name in dict.fromkeys(args.estimators)}
     from jaxslide.model.plant_file import read_plants
 
-    params = SimParams(plant=read_plants(args.plant))
+    # A plant file's loop latency replaces --latency-steps.
+    plant, config = read_plants(args.plant, SimParams().plant, config)
+    params = SimParams(plant=plant)
     rows, results = exp.run_paper_speeds(repetitions=args.repetitions, seed=args.seed,
                                          controllers=tuple(args.controllers), config=config,
                                          estimators=estimators, params=params)
@@ -62,11 +64,14 @@ def _experiment_paper_crowd(args) -> int:
     from jaxslide.experiments import paper_crowd as exp
 
     exp.check_request(args.repetitions, args.horizon, args.example, args.gif_fps)
+    from jaxslide.model.params import PlantParams
     from jaxslide.model.plant_file import read_plants
+    from jaxslide.simulate import SimConfig
 
-    plant = read_plants(args.plant) if args.plant else None
+    plant, loop = read_plants(args.plant, PlantParams(), SimConfig()) if args.plant else (None,
+                                                                                        None)
     runs = exp.method_runs(args.repetitions, args.seed, args.horizon,  # validated: no work yet
-                           plant=plant)
+                           plant=plant, latency_steps=loop and loop.latency_steps)
     scenarios, runs, results = exp.run_paper_crowd(args.repetitions, args.seed, args.horizon,
                                                    runs=runs)
     example = exp.choose_example(results) if args.example is None else args.example
@@ -163,14 +168,18 @@ def _with_plant(run, files, source: dict | None = None):
     out under [plant] (so that a run folder re-simulates with the plant it ran)."""
     import dataclasses
 
-    from jaxslide.model.plant_file import plant_to_dict, read_plants
+    from jaxslide.model.plant_file import LOOP_TABLE, plant_to_dict, read_plants
 
     if not files:
         return run, source
-    plant = read_plants(files, run.params.plant)
-    run = dataclasses.replace(run, params=run.params.replace(plant=plant))
+    plant, sim = read_plants(files, run.params.plant, run.sim)
+    run = dataclasses.replace(run, params=run.params.replace(plant=plant), sim=sim)
     if source is not None:
-        source = {**source, "plant": plant_to_dict(plant)}
+        simulation = {k: v for k, v in source.get("simulation", {}).items()
+                      if k != "latency_steps"}
+        source = {**source, "simulation": simulation,
+                  "plant": {**plant_to_dict(plant), LOOP_TABLE: {
+                      "latency_steps": sim.latency_steps}}}
     return run, source
 
 

@@ -68,7 +68,8 @@ from jaxslide_runtime.drivers import qolo_wheels, rokubi
 from jaxslide_runtime.nominal import OperatorFlag, send_operator
 
 from jaxslide import stages
-from jaxslide.model.scenarios import BEHAVIOURS, PEDESTRIAN_TYPES, build_scenarios
+from jaxslide.model.scenarios import (BEHAVIOURS, PEDESTRIAN_TYPES, build_scenarios,
+                                      with_pedestrian_model)
 from jaxslide.simulate import SimConfig, SimParams, planner_view, simulate
 
 MODES = ("lockstep", "realtime")
@@ -259,7 +260,8 @@ class _Plant:
 
     def __init__(self, params: SimParams, scenario: HilScenario, config: SimConfig):
         self.scenario = scenario.scenarios()
-        one = jax.tree_util.tree_map(lambda x: x[0], self.scenario)
+        one = with_pedestrian_model(params.plant.pedestrian,
+                                    jax.tree_util.tree_map(lambda x: x[0], self.scenario))
         # Only the stage names and the sub-steps matter to the plant: one static key.
         key = SimConfig(backend=config.backend, planner=config.planner,
                         substeps=config.substeps)
@@ -301,7 +303,8 @@ class _MujocoPlant:
         from jaxslide.model.mujoco_c import MujocoPlant
 
         self.scenario = scenario.scenarios()
-        one = jax.tree_util.tree_map(lambda x: x[0], self.scenario)
+        one = with_pedestrian_model(params.plant.pedestrian,
+                                    jax.tree_util.tree_map(lambda x: x[0], self.scenario))
         self.substeps = config.substeps
         self.engine = MujocoPlant(params.plant, one, params.controller.time_step / config.substeps)
         self.engine.data.qvel[:3] = 0.0

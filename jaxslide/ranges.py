@@ -185,7 +185,23 @@ CONTACT = {
     "friction_speed": Range(1e-5, 1.0),  # ε [m/s]
 }
 
+#: [plant.pedestrian] (``PedestrianModel``): factors on the generator's pedestrians [-]; a
+#: decade either way covers the spread of human stance and tissue properties.
+PEDESTRIAN = {
+    "stance_stiffness": Range(0.1, 10.0),
+    "stance_damping": Range(0.1, 10.0),
+    "max_force": Range(0.1, 10.0),
+    "body_stiffness": Range(0.1, 10.0),
+    "friction": Range(0.0, 5.0),
+}
+
 #: The plant file's tables (``PlantParams``'s fields) and their fields' ranges: a plant file,
 #: a config's [plant] tables and ``--plant`` are all checked against these.
 PLANT = {"robot": ROBOT, "servo": SERVO, "contact": CONTACT, "sensor": SENSOR,
-         "geometry": GEOMETRY}
+         "geometry": GEOMETRY, "pedestrian": PEDESTRIAN}
+
+#: [plant.loop] of a plant file: the control loop's properties that are the real robot's
+#: rather than the controller's (applied to ``SimConfig``).
+LOOP = {
+    "latency_steps": SIMULATION["latency_steps"],  # command latency [5 ms control periods]
+}

@@ -40,7 +40,7 @@ from jaxslide.control.sliding_ds import ControllerParams, controller_step, init_
 from jaxslide.metrics import (MetricConfig, Metrics, finalize_metrics, init_metric_state,
                               update_metric_state)
 from jaxslide.model.params import PlantParams
-from jaxslide.model.scenarios import Scenarios
+from jaxslide.model.scenarios import Scenarios, with_pedestrian_model
 from jaxslide.pytree import pytree_dataclass
 from jaxslide.ranges import SIMULATION
 from jaxslide.validate import check_fields
@@ -162,6 +162,7 @@ def rollout(params: SimParams, scenario: Scenarios, config: SimConfig) -> SimRes
     dt_control = ctrl.time_step
     dt = dt_control / config.substeps
     n_steps = config.steps(dt_control)
+    scenario = with_pedestrian_model(params.plant.pedestrian, scenario)
     plant_state = backend.init(params.plant, scenario)
     pose0 = scenario.robot_pose
     nominal0 = planner.command(params.planner, pose0, jnp.zeros((), pose0.dtype),

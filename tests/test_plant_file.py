@@ -138,3 +138,37 @@ def test_a_bad_plant_flag_fails_before_any_work(tmp_path, capsys):
                  "--plant", str(bad)]) == 2
     assert "plant.sensor.lag = 2.0" in capsys.readouterr().err
     assert not (tmp_path / "o" / "metrics.json").exists()
+
+
+def test_pedestrian_factors_and_the_loop_latency(tmp_path):
+    """The pedestrian table scales the scenarios' arrays inside the rollout (1: bit for bit
+    the generator's run); the loop table sets the latency; both through a config and --plant."""
+    import jax
+
+    from jaxslide.model.scenarios import ScenarioConfig, generate_scenarios
+    from jaxslide.simulate import SimConfig, SimParams, simulate
+
+    scenarios = generate_scenarios(ScenarioConfig(count=3, seed=4, behaviours=("static",),
+                                                  behaviour_weights=(1.0,)))
+    sim = SimConfig(horizon=2.5)
+    base = jax.device_get(simulate(SimParams(), scenarios, sim).metrics)
+    ones = apply_plant({"pedestrian": {"stance_stiffness": 1.0, "friction": 1.0}})
+    same = jax.device_get(simulate(SimParams(plant=ones), scenarios, sim).metrics)
+    for a, b in zip(jax.tree_util.tree_leaves(base), jax.tree_util.tree_leaves(same)):
+        np.testing.assert_array_equal(a, b)
+    soft = apply_plant({"pedestrian": {"stance_stiffness": 0.2, "max_force": 0.3}})
+    moved = jax.device_get(simulate(SimParams(plant=soft), scenarios, sim).metrics)
+    assert not np.allclose(base.peak_force, moved.peak_force)
+
+    path = write_plant(tmp_path / "p.json", {"pedestrian": {"friction": 0.5},
+                                             "loop": {"latency_steps": 6}})
+    plant, loop = read_plants([path], PlantParams(), sim)
+    assert float(plant.pedestrian.friction) == 0.5 and loop.latency_steps == 6
+    cfg = tmp_path / "run.toml"
+    cfg.write_text('[plant]\nfile = "p.json"\n')
+    assert load_run_config(cfg).sim.latency_steps == 6
+    cfg.write_text('[simulation]\nlatency_steps = 2\n[plant]\nfile = "p.json"\n')
+    with pytest.raises(ConfigError, match="contradicts the plant's loop.latency_steps = 6"):
+        load_run_config(cfg)
+    with pytest.raises(ConfigError, match="plant.loop.latency_steps = 500"):
+        apply_plant({"loop": {"latency_steps": 500}})

@@ -10,8 +10,9 @@ Its tables, every field optional (the defaults are those of the dataclasses;
     [controller]    # kind, mode, temperature, speed_bound, hysteresis
     [controller.gains]   # SlidingDSGains, each within GAIN_RANGES (SPEC §4), F_r ≤ F_a ≤ F_n
     [planner]       # the planner stage's parameters (its params_type's fields)
-    [plant]         # file = a plant file, then [plant.robot|servo|contact|sensor|geometry]
-                    # fields (PlantParams; jaxslide.model.plant_file)
+    [plant]         # file = a plant file, then [plant.robot|servo|contact|sensor|geometry|
+                    # pedestrian] fields (PlantParams) and [plant.loop] latency_steps
+                    # (jaxslide.model.plant_file)
 
 The tune config holds these same tables (:mod:`jaxslide.config.tune`).
 """
@@ -182,10 +183,15 @@ def run_config_from_dict(data: dict[str, Any], base: str | Path = ".") -> RunCon
                                                          for k in RUN_TABLES)
     sim = simulation_from_dict(simulation, base)
     weights = estimator_weights_from_dict(simulation, sim.estimator, Path(base))
+    plant, loop = plant_from_config(plant, base)
+    for name, value in loop.items():
+        if name in simulation and simulation[name] != value:
+            raise ConfigError(f"simulation.{name} = {simulation[name]} contradicts the plant's "
+                              f"loop.{name} = {value}: give it in one place")
+    sim = dataclasses.replace(sim, **loop) if loop else sim
     return RunConfig(
         params=SimParams(controller=controller_from_dict(controller), estimator=weights,
-                         planner=planner_from_dict(planner, sim.planner),
-                         plant=plant_from_config(plant, base)),
+                         planner=planner_from_dict(planner, sim.planner), plant=plant),
         sim=sim,
         scenarios=scenario_config_from_dict(scenarios),
     )

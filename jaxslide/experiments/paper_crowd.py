@@ -171,12 +171,12 @@ def check_request(repetitions: int, horizon: float, example: int | None,
                          f"control rate is {rate} Hz)")
 
 
-def method_runs(repetitions: int, seed: int, horizon: float,
-                plant=None) -> dict[str, tuple[dict, RunConfig]]:
+def method_runs(repetitions: int, seed: int, horizon: float, plant=None,
+                latency_steps: int | None = None) -> dict[str, tuple[dict, RunConfig]]:
     """(source tables, validated RunConfig) of every method; a bad value (e.g. a horizon out
     of its range) raises ConfigError naming the field here, before anything is simulated.
     plant: a PlantParams (``--plant`` files) spelled out as the tables' [plant]; None: the
-    default plant."""
+    default plant. latency_steps: the plant files' loop latency (None: the experiment's)."""
     from jaxslide.model.plant_file import plant_to_dict
 
     runs = {}
@@ -184,6 +184,8 @@ def method_runs(repetitions: int, seed: int, horizon: float,
         source = method_source(method, repetitions, seed, horizon)
         if plant is not None:
             source["plant"] = plant_to_dict(plant)
+        if latency_steps is not None:
+            source["simulation"]["latency_steps"] = latency_steps
         try:
             runs[key] = (source, run_config_from_dict(source))
         except ConfigError as e:

@@ -23,7 +23,7 @@ import numpy as np
 from jaxslide.model import mjx_backend
 from jaxslide.model.backend import Observation
 from jaxslide.model.params import PlantParams
-from jaxslide.model.scenarios import Scenarios
+from jaxslide.model.scenarios import Scenarios, with_pedestrian_model
 
 mujoco = mjx_backend.mujoco
 
@@ -64,6 +64,7 @@ class MujocoPlant:
                  robot: mjx_backend.Robot = mjx_backend.QOLO):
         n = scenario.ped_position.shape[0]
         mjx_backend.check_plant(robot, plant)
+        scenario = with_pedestrian_model(plant.pedestrian, scenario)  # as the rollout does
         self.model = mjx_backend.compile_model(n, timestep, robot)
         self.data = mujoco.MjData(self.model)
         mjx_backend.set_plant_c(self.model, self.data, plant, scenario.ped_mass, robot)

@@ -121,11 +121,35 @@ class BumperSensor:
 
 
 @pytree_dataclass
+class PedestrianModel:
+    """Corrections to the pedestrians the scenario generator draws: each a factor on one
+    array of every scenario's pedestrians (``Scenarios``), applied inside the rollout
+    (:func:`jaxslide.model.scenarios.with_pedestrian_model`), so that a calibration can
+    identify, the tuner vary and the sensitivity study differentiate them. 1 (the default)
+    leaves the generator's values (``PEDESTRIAN_BODY``, SPEC §6) as they are, bit for bit.
+
+    stance_stiffness, stance_damping: () factors on the stance's spring [N/m] and damper
+        [N·s/m] (``ped_stance_stiffness``, ``ped_stance_damping``)
+    max_force: () factor on the largest stance force (``ped_max_force``: the braced force of
+        a braced person, the walking force of a walker) [N]
+    body_stiffness: () factor on the leg's contact stiffness (``ped_body_stiffness``) [N/m]
+    friction: () factor on the bumper–clothing Coulomb friction (``friction``) [-]
+    """
+
+    stance_stiffness: float = 1.0
+    stance_damping: float = 1.0
+    max_force: float = 1.0
+    body_stiffness: float = 1.0
+    friction: float = 1.0
+
+
+@pytree_dataclass
 class PlantParams:
-    """All physical parameters of the planar backend."""
+    """All physical parameters of the planar backend (and the pedestrians' corrections)."""
 
     robot: RobotBody = RobotBody()
     servo: WheelServo = WheelServo()
     contact: ContactModel = ContactModel()
     sensor: BumperSensor = BumperSensor()
     geometry: BumperGeometry = BumperGeometry()
+    pedestrian: PedestrianModel = PedestrianModel()

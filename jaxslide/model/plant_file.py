@@ -9,8 +9,10 @@ config's ``[plant]`` table, below). The format is plain JSON, no pickle::
      "meta": {...}}                   # optional, free-form: who wrote it, from what
 
 ``plant`` holds any subset of the tables of :data:`jaxslide.ranges.PLANT` (robot, servo,
-contact, sensor, geometry) and of their fields; what it leaves out keeps the value of the
-plant it is applied to (:func:`apply_plant`), so a sensor fit and a plant fit compose:
+contact, sensor, geometry, pedestrian) and of their fields, and optionally ``loop``
+(:data:`jaxslide.ranges.LOOP`: ``latency_steps``, the real loop's command latency, which
+sets ``SimConfig.latency_steps``); what it leaves out keeps the value of the plant it is
+applied to (:func:`apply_plant`, :func:`apply_loop`), so a sensor fit and a plant fit compose:
 ``--plant plant.json --plant sensor.json`` applies both, in that order. Every field is checked
 against its range in :data:`jaxslide.ranges.PLANT` and the sensor's bypass fractions must sum
 below 1, before any work; errors name the file, the table, the field, the value and the range.
@@ -32,13 +34,15 @@ from pathlib import Path
 from typing import Any
 
 from jaxslide.model.params import PlantParams
-from jaxslide.ranges import PLANT
+from jaxslide.ranges import LOOP, PLANT
 from jaxslide.validate import ConfigError, check_number, check_unknown
 
 #: The ``format`` entry of a plant file.
 FORMAT = "jaxslide-plant"
 #: The format's version this code writes and reads.
 VERSION = 1
+#: The table of a plant file that sets the simulation's loop, not PlantParams.
+LOOP_TABLE = "loop"
 
 
 def check_plant_values(plant: PlantParams, section: str = "plant") -> PlantParams:
@@ -65,9 +69,12 @@ def apply_plant(table: dict[str, Any], base: PlantParams = PlantParams(),
     of range raise :class:`ConfigError` naming ``section.table.field``."""
     if not isinstance(table, dict):
         raise ConfigError(f"{section}: expected a table of {sorted(PLANT)}, got {table!r}")
-    check_unknown(section, table, PLANT)
+    check_unknown(section, table, (*PLANT, LOOP_TABLE))
+    loop_values(table, section)  # checked here too, applied by apply_loop
     parts = {}
     for name, values in table.items():
+        if name == LOOP_TABLE:
+            continue
         if not isinstance(values, dict):
             raise ConfigError(f"{section}.{name}: expected a table of fields, got {values!r}")
         ranges = PLANT[name]
@@ -76,6 +83,21 @@ def apply_plant(table: dict[str, Any], base: PlantParams = PlantParams(),
                    for k, v in values.items()}
         parts[name] = dataclasses.replace(getattr(base, name), **checked)
     return check_plant_values(dataclasses.replace(base, **parts), section)
+
+
+def loop_values(table: dict[str, Any], section: str = "plant") -> dict[str, int]:
+    """The checked ``loop`` table of a plant table ({} where absent)."""
+    loop = table.get(LOOP_TABLE, {})
+    if not isinstance(loop, dict):
+        raise ConfigError(f"{section}.{LOOP_TABLE}: expected a table of fields, got {loop!r}")
+    check_unknown(f"{section}.{LOOP_TABLE}", loop, LOOP)
+    return {k: check_number(f"{section}.{LOOP_TABLE}", k, v, *LOOP[k]) for k, v in loop.items()}
+
+
+def apply_loop(table: dict[str, Any], sim, section: str = "plant"):
+    """``sim`` (a SimConfig) with the plant table's ``loop`` fields set."""
+    values = loop_values(table, section)
+    return dataclasses.replace(sim, **values) if values else sim
 
 
 def plant_to_dict(plant: PlantParams, tables=None) -> dict[str, dict[str, float]]:
@@ -92,7 +114,8 @@ def write_plant(path, plant: PlantParams | dict, meta: dict | None = None,
     if isinstance(plant, PlantParams):
         body = plant_to_dict(plant, tables)
     else:
-        body = {t: {k: float(v) for k, v in fields.items()} for t, fields in plant.items()}
+        body = {t: {k: (int(v) if t == LOOP_TABLE else float(v)) for k, v in fields.items()}
+                for t, fields in plant.items()}
     apply_plant(body, section=str(path))
     doc = {"format": FORMAT, "version": VERSION, "plant": body}
     if meta:
@@ -129,22 +152,33 @@ def read_plant(path, base: PlantParams = PlantParams()) -> PlantParams:
     return apply_plant(read_plant_table(path), base, section=f"{path}: plant")
 
 
-def read_plants(paths, base: PlantParams = PlantParams()) -> PlantParams:
-    """``base`` with each plant file of ``paths`` applied in turn (later files win)."""
+def read_plants(paths, base: PlantParams = PlantParams(), sim=None):
+    """``base`` with each plant file of ``paths`` applied in turn (later files win); with
+    ``sim`` (a SimConfig), (plant, sim) with the files' ``loop`` fields applied to it too."""
     for p in paths:
-        base = read_plant(p, base)
-    return base
+        table = read_plant_table(p)
+        base = apply_plant(table, base, section=f"{p}: plant")
+        if sim is not None:
+            sim = apply_loop(table, sim, section=f"{p}: plant")
+    return base if sim is None else (base, sim)
 
 
 def plant_from_config(table: dict[str, Any], base_dir: str | Path = ".",
-                      base: PlantParams = PlantParams()) -> PlantParams:
+                      base: PlantParams = PlantParams()) -> tuple[PlantParams, dict]:
     """A config's ``[plant]`` table: ``file`` (a plant file, relative to ``base_dir``) applied
-    to ``base`` first, then the table's own sub-tables."""
+    to ``base`` first, then the table's own sub-tables. Returns (plant, loop): loop the
+    ``loop`` fields of the file and the table (the table's win), for the SimConfig."""
     table = dict(table)
     file = table.pop("file", None)
+    loop: dict = {}
     if file is not None:
         if not isinstance(file, str) or not file:
             raise ConfigError(f"plant.file: expected a plant file's path, got {file!r}")
         path = Path(file) if Path(file).is_absolute() else Path(base_dir) / file
-        base = read_plant(path, base)
-    return apply_plant(table, base) if table else base
+        file_table = read_plant_table(path)
+        base = apply_plant(file_table, base, section=f"{path}: plant")
+        loop.update(loop_values(file_table, f"{path}: plant"))
+    if table:
+        base = apply_plant(table, base)
+        loop.update(loop_values(table))
+    return base, loop

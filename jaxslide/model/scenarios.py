@@ -143,6 +143,22 @@ class Scenarios:
         return jax.tree_util.tree_map(lambda x: x[index], self)
 
 
+#: The Scenarios array each field of :class:`~jaxslide.model.params.PedestrianModel` scales.
+PEDESTRIAN_MODEL_ARRAYS = {"stance_stiffness": "ped_stance_stiffness",
+                           "stance_damping": "ped_stance_damping",
+                           "max_force": "ped_max_force",
+                           "body_stiffness": "ped_body_stiffness",
+                           "friction": "friction"}
+
+
+def with_pedestrian_model(model, scenarios):
+    """``scenarios`` (any batch shape) with the factors of ``model`` (a PedestrianModel)
+    multiplied onto their arrays (:data:`PEDESTRIAN_MODEL_ARRAYS`); traceable, and the
+    identity, bit for bit, at the default factors of 1."""
+    return scenarios.replace(**{array: getattr(scenarios, array) * getattr(model, field)
+                                for field, array in PEDESTRIAN_MODEL_ARRAYS.items()})
+
+
 @dataclasses.dataclass(frozen=True)
 class ScenarioConfig:
     """Validated scenario-generator settings (the ``[scenarios]`` table of a config file).
