@@ -15,9 +15,10 @@ import pytest
 from jaxslide.config.calibrate_plant import calibrate_plant_config_from_dict
 from jaxslide.experiments.paper_speeds import paper_speed_scenarios
 from jaxslide.identify import plant as ip
-from jaxslide.identify.plant_run import fit_one, paper_params
+from jaxslide.identify import plant_run
+from jaxslide.identify.plant_run import candidate_steps, fit_one, paper_params, pedestrian_factors
 from jaxslide.ranges import PLANT
-from jaxslide.simulate import SimConfig, simulate
+from jaxslide.simulate import simulate
 from jaxslide.tune.sensitivity.jacobian import as_float64
 from jaxslide.validate import ConfigError
 
@@ -32,11 +33,18 @@ RECOVERY_TOL = 0.05
 FD_TOL = 1e-3
 #: Central-difference step in unit coordinates (float64).
 FD_STEP = 1e-4
-#: The exact settle transient equals the project's metric to a sample's rounding [s].
-TRANSIENT_TOL = 1e-6
+#: The exact settle transient equals the project's metric (a float32 sum of 5 ms samples:
+#: far below one sample) [s].
+TRANSIENT_TOL = 1e-4
 
 TINY_NAMES = ("contact.padding_stiffness", "pedestrian.stance_stiffness")
 TINY_TRUTH = np.array([0.5, 0.5])
+#: The command test's config. The synthetic problem below is the same Problem (one
+#: repetition per speed, 2.5 s, two substeps, latency 3), so the compilations (the module-level
+#: jitted value-and-grad and Jacobian of plant_run, the simulation) are shared in a session.
+TINY_CONFIG = {"repetitions": 1, "horizon": 2.5, "substeps": 2, "latencies": [3],
+               "parameters": list(TINY_NAMES), "definitions": ["settle"], "starts": 1,
+               "steps": 2, "exact_every": 1}
 
 
 def test_parameter_map_round_trips_and_stays_in_ranges():
@@ -97,8 +105,7 @@ def tiny():
     """Four scenarios (one per speed), a short horizon: the synthetic problem."""
     params = paper_params()
     scenarios = paper_speed_scenarios(1, 0)
-    sim = SimConfig(horizon=2.5, substeps=2, latency_steps=3, record=True, remat=True)
-    problem = ip.Problem(TINY_NAMES, ip.Design(1), sim)
+    problem = plant_run.problem_for(calibrate_plant_config_from_dict(TINY_CONFIG), 3)
     stats = ip.simulate_statistics(problem, jnp.asarray(TINY_TRUTH), params, scenarios)
     p = ip.pooled(stats, problem.design, "settle")
     paper = ip.paper_targets()
@@ -112,8 +119,8 @@ def tiny():
 
 
 def test_exact_settle_transient_is_the_projects_metric(tiny):
-    params, scenarios, _, _ = tiny
-    result = simulate(params, scenarios, SimConfig(horizon=2.5, substeps=2, record=True))
+    params, scenarios, problem, _ = tiny
+    result = simulate(params, scenarios, problem.sim)
     f = np.asarray(ip.arc_force(result.trajectory, smooth=False))
     g = params.controller.sliding
     for i in range(f.shape[0]):
@@ -127,14 +134,16 @@ def test_exact_settle_transient_is_the_projects_metric(tiny):
 def test_loss_is_zero_at_truth_and_fit_recovers_it(tiny):
     params, scenarios, problem, targets = tiny
     weight = jnp.asarray([1.0, 0.0])  # the settle definition the targets came from
-    vg = jax.jit(jax.value_and_grad(
-        lambda z, w: ip.loss(problem, z, params, scenarios, targets, w)))
-    value, grad = vg(jnp.asarray(ip.unit_to_z(TINY_TRUTH)), weight)
+    def vg(z, w):
+        return plant_run._VALUE_AND_GRAD(problem, z, params, scenarios, targets, w)
+    value, _ = vg(jnp.asarray(ip.unit_to_z(TINY_TRUTH)), weight)
     assert float(value) < ZERO_LOSS_TOL
     start = np.array([0.3, 0.7])
     assert float(vg(jnp.asarray(ip.unit_to_z(start)), weight)[0]) > 0.1
-    cfg = calibrate_plant_config_from_dict({"steps": 40, "learning_rate": 0.05})
-    (z, best), _ = fit_one(vg, ip.unit_to_z(start), weight, cfg)
+    cfg = calibrate_plant_config_from_dict(dict(TINY_CONFIG, steps=40, learning_rate=0.05))
+    (z, _), history, path = fit_one(vg, ip.unit_to_z(start), weight, cfg)
+    assert len(history) == len(path) == 41 and history[-1] == pytest.approx(
+        float(vg(jnp.asarray(path[-1]), weight)[0]))
     u = np.asarray(ip.z_to_unit(jnp.asarray(z)))
     np.testing.assert_allclose(u, TINY_TRUTH, atol=RECOVERY_TOL)
 
@@ -144,8 +153,8 @@ def test_jacobian_matches_central_differences(tiny):
     u0 = np.array([0.4, 0.6])
     with jax.enable_x64(True):
         p64, s64, t64 = as_float64(params), as_float64(scenarios), as_float64(targets)
-        jac = np.asarray(jax.jit(lambda v: ip.jacobian(problem, v, p64, s64, t64, "settle"))(
-            jnp.asarray(u0, jnp.float64)))
+        jac = np.asarray(plant_run._JACOBIAN(problem, jnp.asarray(u0, jnp.float64), p64, s64,
+                                             t64, definition="settle"))
         res = jax.jit(lambda v: ip.residuals(problem, v, p64, s64, t64)[0])
         fd = np.stack([(np.asarray(res(jnp.asarray(u0 + FD_STEP * e)))
                         - np.asarray(res(jnp.asarray(u0 - FD_STEP * e)))) / (2 * FD_STEP)
@@ -171,22 +180,65 @@ def test_identifiability_of_a_known_jacobian():
     assert not any(p["pinned"] for p in deficient["parameters"].values())
 
 
-def test_command_writes_its_files(tmp_path):
+def test_selection_ranks_by_exact_loss_and_falls_back():
+    cands = [{"soft_loss": 1.0, "exact_loss": {"settle": 80.0, "return": 5.0}},  # knife edge
+             {"soft_loss": 6.0, "exact_loss": {"settle": 7.0, "return": 9.0}},
+             {"soft_loss": 9.0, "exact_loss": {"settle": float("nan"), "return": 1.0}}]
+    sel = ip.select_best(cands, "settle", reference_loss=12.0)
+    assert sel["candidate"] is cands[1] and not sel["fallback"]
+    assert ip.select_best(cands, "return")["candidate"] is cands[2]
+    worse = ip.select_best(cands, "settle", reference_loss=6.5)
+    assert worse["fallback"] and "6.5" in worse["reason"]
+    assert candidate_steps([5, 4, 3, 1, 2, 6, 7], 3) == [0, 3, 6]
+    assert candidate_steps([5, 4, 3, 9, 1, 6, 7, 8], 3) == [0, 3, 4, 6, 7]
+
+
+def test_peak_summary_and_pedestrian_factors():
+    peaks = np.array([100.0, 200.0, 300.0] * 4) + np.repeat([0.0, 1.0, 2.0, 3.0], 3)
+    out = ip.peak_summary(peaks, 3)
+    assert list(out) == ["0.5", "0.75", "1.0", "1.25"]
+    assert out["0.75"] == {"min": 101.0, "median": 201.0, "mean": 201.0, "max": 301.0,
+                           "above_150": pytest.approx(2 / 3)}
+    f = pedestrian_factors({"pedestrian.friction": 1.5, "servo.speed_bandwidth": 9.0})
+    assert f == {"stance_stiffness": 1.0, "stance_damping": 1.0, "braced_force": 1.0,
+                 "body_stiffness": 1.0, "friction": 1.5}
+
+
+def test_command_writes_its_files(tmp_path, capsys):
     from jaxslide.cli import main
 
     cfg = tmp_path / "c.toml"
-    cfg.write_text('repetitions = 1\nhorizon = 2.5\nsubsteps = 2\nlatencies = [3]\n'
-                   'parameters = ["pedestrian.stance_stiffness"]\nstarts = 1\nsteps = 1\n')
+    cfg.write_text("\n".join(f"{k} = {json.dumps(v)}" for k, v in TINY_CONFIG.items()))
     out = tmp_path / "out"
     assert main(["calibrate", "plant", "--config", str(cfg), "--out", str(out)]) == 0
-    for name in ("plant.json", "plant_settle.json", "plant_return.json", "fit.json", "fit.png",
-                 "residuals.png", "checkpoint.npz"):
+    printed = capsys.readouterr().out
+    assert "peak arc force" in printed and "hand-set" in printed
+    for name in ("plant.json", "plant_settle.json", "fit.json", "fit.png", "residuals.png",
+                 "checkpoint.npz"):
         assert (out / name).is_file(), name
     doc = json.loads((out / "fit.json").read_text())
-    assert set(doc["definitions"]) == {"settle", "return"}
+    assert set(doc["definitions"]) == {"settle"}
+    res = doc["definitions"]["settle"]
+    # the start (= the hand-set plant at the default latency 3), 2 steps, the end: all scored
+    (start,) = doc["starts"]
+    assert [c["step"] for c in doc["fits"][0]["candidates"]] == [0, 1, 2]
+    assert set(start["end"]) == {"step", "soft_loss", "exact_loss"}
+    # the selected point is the lowest exact loss seen, never worse than the hand-set plant
+    seen = [c["exact_loss"]["settle"] for c in doc["fits"][0]["candidates"]]
+    assert res["loss_exact"] == pytest.approx(min(min(seen), res["hand_set_loss_exact"]),
+                                              rel=1e-5)
+    assert res["loss_exact"] <= res["hand_set_loss_exact"] * (1 + 1e-5)
+    assert set(res["peaks"]) == set(doc["hand_set"]["peaks"]) == {"0.5", "0.75", "1.0", "1.25"}
     plant = json.loads((out / "plant.json").read_text())
-    assert plant["plant"] == {}  # only a pedestrian factor was identified
-    assert "pedestrian.stance_stiffness" in plant["meta"]["pedestrian_factors"]
+    assert set(plant["plant"]) == {"contact"}  # the pedestrian factor is in meta
+    meta = plant["meta"]
+    assert meta["latency_steps"] == 3 and isinstance(meta["latency_steps"], int)
+    assert set(meta["pedestrian_factors"]) == {"stance_stiffness", "stance_damping",
+                                               "braced_force", "body_stiffness", "friction"}
+    assert meta["pedestrian_factors"]["friction"] == 1.0  # not identified
+    assert meta["pedestrian_factors"]["stance_stiffness"] == pytest.approx(
+        res["best"]["values"]["pedestrian.stance_stiffness"])
+    assert meta["loss_exact"] == res["loss_exact"] and meta["fallback"] == res["fallback"]
     # --resume finds every fit done and rewrites the same result
     assert main(["calibrate", "plant", "--config", str(cfg), "--out", str(out),
                  "--resume"]) == 0

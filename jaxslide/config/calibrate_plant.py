@@ -36,6 +36,7 @@ FIT_RANGES = {
     "learning_rate": Range(1e-4, 1.0),
     "gradient_clip": Range(1e-3, 1e4),
     "checkpoint_every": Range(1, 10000, True),
+    "exact_every": Range(1, 10000, True),
 }
 #: Command latencies of the grid [control periods] and their count.
 LATENCY_RANGE = Range(0, 40, True)
@@ -86,6 +87,8 @@ class CalibratePlantConfig:
     starts: fits per (latency, definition): the hand-set plant first if ``nominal_start``,
         then scrambled Sobol points;  steps, learning_rate, gradient_clip: Adam on z
     checkpoint_every: Adam steps between checkpoints
+    exact_every: Adam steps between the path points whose exact loss is evaluated (besides
+        the start, the end and the lowest soft loss): the selection ranks by it
     """
 
     repetitions: int = 5
@@ -103,6 +106,7 @@ class CalibratePlantConfig:
     learning_rate: float = 0.08
     gradient_clip: float = 10.0
     checkpoint_every: int = 5
+    exact_every: int = 5
     targets: TargetSettings = TargetSettings()
     statistics: StatisticsConfig = StatisticsConfig()
 

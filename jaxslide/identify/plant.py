@@ -562,3 +562,52 @@ def nominal_units(names) -> np.ndarray:
     """(P,) unit coordinates of the hand-set plant, clipped into the ranges."""
     return np.clip([value_to_unit(PARAMETERS[n], PARAMETERS[n].nominal) for n in names],
                    0.0, 1.0)
+
+
+def exact_residuals(exact: dict, targets: Targets) -> dict:
+    """{definition: (R,) normalised residuals} of the hard statistics of :func:`exact_report`
+    (the same formula as the fit's, :func:`residuals_from_pooled`)."""
+    out = {}
+    for d in DEFINITIONS:
+        pooled_d = {k: jnp.asarray(v) for k, v in exact[d].items() if k != "transient_std"}
+        out[d] = np.asarray(residuals_from_pooled(pooled_d, targets), float)
+    return out
+
+
+def exact_losses(problem: Problem, u, params: SimParams, scenarios: Scenarios,
+                 targets: Targets) -> tuple[dict, dict]:
+    """({definition: exact loss Σ r²}, the :func:`exact_report`) at u: one simulation serves
+    both definitions. This, not the soft loss, is what the fit's selection ranks by: the
+    surrogate can be far below it where runs sit at a threshold (a 1.25 m/s run whose force
+    hovers at F_n ± band settles in the surrogate and never in the hard statistic)."""
+    exact = exact_report(problem, u, params, scenarios)
+    return {d: float(np.sum(r * r)) for d, r in exact_residuals(exact, targets).items()}, exact
+
+
+def peak_summary(peaks, repetitions: int) -> dict:
+    """Per paper speed, the distribution of the runs' peak arc force [N]: min, median, mean,
+    max and the fraction above 150 N (the paper: "a peak collision force over 150 N in most
+    cases"; it gives no upper figure)."""
+    by = np.asarray(peaks, float).reshape(len(PAPER_SPEEDS), repetitions)
+    return {str(s): {"min": float(row.min()), "median": float(np.median(row)),
+                     "mean": float(row.mean()), "max": float(row.max()),
+                     "above_150": float(np.mean(row > 150.0))}
+            for s, row in zip(PAPER_SPEEDS, by)}
+
+
+def select_best(candidates, definition: str, reference_loss: float | None = None) -> dict:
+    """The candidate with the lowest EXACT loss of ``definition`` (each candidate a dict with
+    ``exact_loss: {definition: float}``), as {"candidate", "fallback", "reason"}: where
+    ``reference_loss`` (the hand-set plant's exact loss) is lower than the best candidate's,
+    ``fallback`` is True: the caller keeps the hand-set plant and says so."""
+    finite = [c for c in candidates if math.isfinite(c["exact_loss"][definition])]
+    best = min(finite, key=lambda c: c["exact_loss"][definition]) if finite else None
+    if best is None:
+        return {"candidate": None, "fallback": True,
+                "reason": "no candidate has a finite exact loss"}
+    loss_b = best["exact_loss"][definition]
+    if reference_loss is not None and reference_loss < loss_b:
+        return {"candidate": best, "fallback": True,
+                "reason": f"best fitted exact loss {loss_b:.3g} is worse than the hand-set "
+                          f"plant's {reference_loss:.3g}"}
+    return {"candidate": best, "fallback": False, "reason": None}

@@ -4,19 +4,32 @@ checkpoint, its identifiability analysis and its outputs.
 For every latency of the grid (``SimConfig.latency_steps``, static: one compilation each),
 every transient definition and every start (the hand-set plant, then scrambled Sobol points
 in the unit coordinates), Adam (:func:`jaxslide.tune.optimizers.adam`) moves z for ``steps``
-steps; the best point seen is the fit's result. Both definitions share one compiled loss
-(a traced one-hot picks the definition). The checkpoint (``DIR/checkpoint.npz``, written
+steps on the soft (smooth-surrogate) loss. Both definitions share one compiled loss (a
+traced one-hot picks the definition).
+
+Selection is by the EXACT (hard-threshold) loss, not the soft one the gradient follows: the
+surrogate can sit far below the exact loss at a knife edge (the 2026-12-15 CPU fit's first
+``settle`` result: soft 4.49, exact 86.8, where the hand-set plant's exact loss is 12.0:
+some 1.25 m/s runs hover at F_n + band and stop settling in the hard statistic). Along each
+start's path the exact loss of both definitions is evaluated every ``exact_every`` steps, at
+the end and at the lowest soft loss (one forward simulation each); per (definition, latency)
+the lowest exact loss over every evaluated point (of either definition's paths) is reported,
+and per definition the overall lowest is the fit. Where the hand-set plant's exact loss is
+lower, the hand-set plant is kept instead (``fallback`` in fit.json and plant.json's meta, a
+WARNING line). The checkpoint (``DIR/checkpoint.npz``, written
 every ``checkpoint_every`` steps and after each fit, atomically) holds the running fit's
 Adam state and, in its meta, every finished fit: ``--resume`` continues from it, Ctrl-C ends
 the run with one line (:mod:`jaxslide.interrupt`) and the checkpoint intact.
 
-At the best fit of each definition: the exact (hard-threshold) statistics, the float64
+At the selected point of each definition: the exact (hard-threshold) statistics, the float64
 forward-mode Jacobian of the normalised residuals with respect to the unit coordinates, its
 singular values and vectors and the Laplace/Fisher std (:func:`.plant.identifiability`).
 
 Outputs in DIR: ``plant.json`` (the primary definition's identified PlantParams fields, via
-:func:`jaxslide.model.plant_file.write_plant`; the pedestrian factors and the latency in its
-``meta``), ``plant_<definition>.json`` for each definition, ``fit.json``, ``fit.png`` and
+:func:`jaxslide.model.plant_file.write_plant`; in its ``meta``: ``latency_steps`` (int) and
+``pedestrian_factors`` ({stance_stiffness, stance_damping, braced_force, body_stiffness,
+friction: factor}, 1.0 where not identified), which no PlantParams field holds yet: they act
+through :func:`jaxslide.identify.plant.apply_values`), ``plant_<definition>.json`` for each definition, ``fit.json``, ``fit.png`` and
 ``residuals.png``.
 """
 
@@ -73,26 +86,61 @@ def start_units(cfg: CalibratePlantConfig) -> np.ndarray:
 
 
 def fit_one(vg, z0, weight, cfg: CalibratePlantConfig, state=None, history=None, best=None,
-            on_step=None):
-    """Adam from z0 (or from ``state``) to ``cfg.steps``; returns (best z, best loss,
-    history). ``on_step(state, history, best)`` after each step (the checkpoint)."""
+            on_step=None, path=None):
+    """Adam from z0 (or from ``state``) to ``cfg.steps``; returns (best soft (z, loss),
+    history, path): history[i] the soft loss at path[i], path the z before each step and,
+    last, the final z (len steps + 1; its soft loss is evaluated here and appended to
+    history). ``on_step(state, history, best, path)`` after each step (the checkpoint)."""
     opt = adam(lambda z, w: vg(z, w), cfg.learning_rate, cfg.gradient_clip, ip.Z_RANGE)
     state = opt.init(jnp.asarray(z0)) if state is None else state
     history = list(history or [])
+    path = list(path or [])
     best = best or (None, float("inf"))
     while len(history) < cfg.steps:
         z_before = np.asarray(state.z)
         state, value = opt.step(state, weight)
         value = float(value)
         history.append(value)
+        path.append(z_before.tolist())
         if value < best[1]:
             best = (z_before.tolist(), value)
         if on_step is not None:
-            on_step(state, history, best)
+            on_step(state, history, best, path)
     final = float(vg(state.z, weight)[0])
+    history.append(final)
+    path.append(np.asarray(state.z).tolist())
     if final < best[1]:
         best = (np.asarray(state.z).tolist(), final)
-    return best, history
+    return best, history, path
+
+
+def candidate_steps(history, every: int) -> list[int]:
+    """Indices of a start's path whose exact loss is evaluated: the start, every ``every``
+    steps, the end and the lowest soft loss."""
+    last = len(history) - 1
+    steps = set(range(0, last + 1, every)) | {last, int(np.argmin(history))}
+    return sorted(steps)
+
+
+def evaluate_candidates(problem, path, history, every, params, scenarios, targets) -> list:
+    """The exact loss (both definitions) at :func:`candidate_steps` of one start's path."""
+    out = []
+    for i in candidate_steps(history, every):
+        u = np.asarray(ip.z_to_unit(jnp.asarray(path[i])), float)
+        losses, _ = ip.exact_losses(problem, u, params, scenarios, targets)
+        out.append({"step": i, "u": u.tolist(), "soft_loss": float(history[i]),
+                    "exact_loss": losses})
+    return out
+
+
+def values_of(names, u) -> dict:
+    return {n: float(ip.unit_to_value(ip.PARAMETERS[n], u[i])) for i, n in enumerate(names)}
+
+
+#: Jitted once per process for every Problem (static): a resumed or repeated run in the same
+#: process reuses the compilations.
+_VALUE_AND_GRAD = jax.jit(jax.value_and_grad(ip.loss, argnums=1), static_argnums=0)
+_JACOBIAN = jax.jit(ip.jacobian, static_argnames=("problem", "definition"))
 
 
 def run(cfg: CalibratePlantConfig, out_dir: Path, resume: bool = False, log=print) -> dict:
@@ -118,38 +166,46 @@ def run(cfg: CalibratePlantConfig, out_dir: Path, resume: bool = False, log=prin
     t0 = time.perf_counter()
     for latency in cfg.latencies:
         problem = problem_for(cfg, latency)
-        vg = jax.jit(jax.value_and_grad(
-            lambda z, w, problem=problem: ip.loss(problem, z, params, scenarios, targets, w)))
+        def vg(z, w, problem=problem):
+            return _VALUE_AND_GRAD(problem, z, params, scenarios, targets, w)
         for definition in cfg.definitions:
             weight = jnp.asarray([float(d == definition) for d in ip.DEFINITIONS])
             for k in range(cfg.starts):
                 key = {"latency": latency, "definition": definition, "start": k}
                 if any(all(f[n] == key[n] for n in key) for f in done):
                     continue
-                state = history = best = None
+                state = history = best = path = None
                 if current is not None and all(current[n] == key[n] for n in key):
-                    state, history = restored, current["history"]
+                    state, history, path = restored, current["history"], current["path"]
                     best = (current["best_z"], current["best_loss"])
 
-                def on_step(state, history, best, key=key):
+                def on_step(state, history, best, path, key=key):
                     if len(history) % cfg.checkpoint_every == 0:
-                        cur = dict(key, history=history, best_z=best[0], best_loss=best[1])
+                        cur = dict(key, history=history, path=path, best_z=best[0],
+                                   best_loss=best[1])
                         save_checkpoint(ckpt_path, state, {"config": cfg_dict, "done": done,
                                                            "current": cur})
 
                 z0 = ip.unit_to_z(starts[k])
-                (z, value), history = fit_one(vg, z0, weight, cfg, state, history, best,
-                                              on_step)
-                u = np.asarray(ip.z_to_unit(jnp.asarray(z)), float)
-                done.append(dict(key, u0=starts[k].tolist(), u=u.tolist(), loss=value,
-                                 history=history,
-                                 values={n: float(ip.unit_to_value(ip.PARAMETERS[n], u[i]))
-                                         for i, n in enumerate(names)}))
+                _, history, path = fit_one(vg, z0, weight, cfg, state, history, best,
+                                           on_step, path)
+                cands = evaluate_candidates(problem, path, history, cfg.exact_every, params,
+                                            scenarios, targets)
+                by_exact = min(cands, key=lambda c: c["exact_loss"][definition])
+                by_soft = min(cands, key=lambda c: c["soft_loss"])
+                done.append(dict(key, u0=starts[k].tolist(), history=history,
+                                 candidates=cands, end=cands[-1], best_soft=by_soft,
+                                 best_exact=by_exact, u=by_exact["u"],
+                                 values=values_of(names, by_exact["u"])))
+                z = path[-1]
                 # No running fit: the tree is a placeholder of the template's structure.
                 save_checkpoint(ckpt_path, adam(None, 1.0, 1.0, ip.Z_RANGE).init(
                     jnp.asarray(z)), {"config": cfg_dict, "done": done, "current": None})
-                log(f"latency {latency} {definition:<6} start {k}: loss {history[0]:.2f} → "
-                    f"{value:.2f}  ({time.perf_counter() - t0:.0f} s)")
+                e = cands[-1]
+                log(f"latency {latency} {definition:<6} start {k}: soft {history[0]:.2f} → "
+                    f"{e['soft_loss']:.2f} (exact {e['exact_loss'][definition]:.2f}); best "
+                    f"exact {by_exact['exact_loss'][definition]:.2f} at step "
+                    f"{by_exact['step']}  ({time.perf_counter() - t0:.0f} s)")
     doc = analyse(cfg, done, params, scenarios, targets, log)
     doc["config"] = cfg_dict
     doc["fit_seconds"] = time.perf_counter() - t0
@@ -157,70 +213,113 @@ def run(cfg: CalibratePlantConfig, out_dir: Path, resume: bool = False, log=prin
     return doc
 
 
-def _agreement(fits, names) -> dict:
-    """How the starts of one (latency, definition) agree: the losses, and per parameter the
-    spread (max − min) of u over the starts within 1 (Δχ²) of the best loss."""
-    losses = np.array([f["loss"] for f in fits])
-    u = np.array([f["u"] for f in fits])
+def _agreement(fits, definition, names) -> dict:
+    """How the starts of one (latency, definition) agree: each start's best exact loss along
+    its path, and per parameter the spread (max − min) of u over the starts within 1 (Δχ²)
+    of the best."""
+    losses = np.array([f["best_exact"]["exact_loss"][definition] for f in fits])
+    u = np.array([f["best_exact"]["u"] for f in fits])
     near = losses <= losses.min() + 1.0
     spread = u[near].max(0) - u[near].min(0)
-    return {"losses": losses.tolist(), "starts_near_best": int(near.sum()),
+    return {"exact_losses": losses.tolist(),
+            "end_soft_losses": [f["end"]["soft_loss"] for f in fits],
+            "end_exact_losses": [f["end"]["exact_loss"][definition] for f in fits],
+            "starts_near_best": int(near.sum()),
             "u_spread_near_best": dict(zip(names, spread.tolist())),
             "agree": bool(near.sum() > 1 and spread.max() < 0.1)}
 
 
+def _candidates(done, latency=None) -> list:
+    """Every evaluated point (of either definition's paths), tagged with its origin."""
+    return [dict(c, latency=f["latency"], path_definition=f["definition"], start=f["start"])
+            for f in done if latency is None or f["latency"] == latency
+            for c in f["candidates"]]
+
+
+def starts_table(done) -> list:
+    """Per start: soft and exact loss at its end, at its lowest soft loss, and its best exact
+    point along the path (both definitions' exact losses)."""
+    return [{"latency": f["latency"], "definition": f["definition"], "start": f["start"],
+             **{k: {"step": f[k]["step"], "soft_loss": f[k]["soft_loss"],
+                    "exact_loss": f[k]["exact_loss"]}
+                for k in ("end", "best_soft", "best_exact")}} for f in done]
+
+
 def analyse(cfg, done, params, scenarios, targets, log=print) -> dict:
-    """Best fit per definition, residual per latency, start agreement, exact statistics at
-    the fit and at the hand-set plant, the Jacobian and identifiability."""
+    """Per definition the point of lowest EXACT loss (over every start's evaluated path points
+    at every latency; the hand-set plant instead where it is better: ``fallback``), the
+    residuals per latency, the starts' agreement, the exact statistics and peak distribution
+    at that point and at the hand-set plant, the Jacobian and identifiability there."""
     names = tuple(cfg.parameters)
+    r = cfg.repetitions
     doc = {"parameters": {n: dataclasses.asdict(ip.PARAMETERS[n]) for n in names},
            "targets": {"names": list(ip.target_names()),
                        **{k: np.asarray(v).tolist()
                           for k, v in dataclasses.asdict(targets).items()}},
-           "fits": done, "definitions": {}}
+           "selection": "lowest exact (hard-threshold) loss over every start's path, "
+                        f"evaluated every {cfg.exact_every} steps, at its end and at its "
+                        "lowest soft loss; the hand-set plant where that is lower",
+           "fits": done, "starts": starts_table(done), "definitions": {}}
     rnames = ip.target_names()
+    # the hand-set plant at the project's default latency: the reference and the fallback
+    hand_latency = SimConfig().latency_steps
+    base = problem_for(cfg, hand_latency)
+    u_hand = ip.nominal_units(names)
+    hand_losses, base_exact = ip.exact_losses(base, u_hand, params, scenarios, targets)
+    hand_res = ip.exact_residuals(base_exact, targets)
+    doc["hand_set"] = {"latency": hand_latency, "u": u_hand.tolist(),
+                       "values": values_of(names, u_hand), "exact": base_exact,
+                       "peaks": ip.peak_summary(base_exact["runs"]["peak"], r)}
     for d in cfg.definitions:
-        fits = [f for f in done if f["definition"] == d]
+        doc["hand_set"][d] = {"residuals_exact": dict(zip(rnames, hand_res[d].tolist())),
+                              "loss_exact": hand_losses[d]}
+    for d in cfg.definitions:
         per_latency = {}
         for lat in cfg.latencies:
-            fl = [f for f in fits if f["latency"] == lat]
-            per_latency[str(lat)] = {"best_loss": min(f["loss"] for f in fl),
-                                     "starts": _agreement(fl, names)}
-        best = min(fits, key=lambda f: f["loss"])
-        problem = problem_for(cfg, best["latency"])
-        u = np.asarray(best["u"])
-        r = np.asarray(ip.residuals(problem, jnp.asarray(u), params, scenarios, targets))
+            sel = ip.select_best(_candidates(done, lat), d)["candidate"]
+            fl = [f for f in done if f["latency"] == lat and f["definition"] == d]
+            per_latency[str(lat)] = {
+                "best_exact_loss": sel["exact_loss"][d], "soft_loss_there": sel["soft_loss"],
+                "from": {"definition": sel["path_definition"], "start": sel["start"],
+                         "step": sel["step"]},
+                "starts": _agreement(fl, d, names) if fl else None}
+        choice = ip.select_best(_candidates(done), d, hand_losses[d])
+        if choice["fallback"]:
+            latency, u = hand_latency, u_hand
+            origin = {"hand_set": True}
+            log(f"WARNING: {d}: {choice['reason']}: plant_{d}.json keeps the HAND-SET plant")
+        else:
+            c = choice["candidate"]
+            latency, u = c["latency"], np.asarray(c["u"])
+            origin = {"definition": c["path_definition"], "start": c["start"],
+                      "step": c["step"]}
+        problem = problem_for(cfg, latency)
         k = ip.DEFINITIONS.index(d)
+        soft_r = np.asarray(ip.residuals(problem, jnp.asarray(u), params, scenarios,
+                                         targets))[k]
         with jax.enable_x64(True):
-            jac = jax.jit(lambda v, p, s, t: ip.jacobian(problem, v, p, s, t, d))(
-                jnp.asarray(u, jnp.float64), as_float64(params), as_float64(scenarios),
-                as_float64(targets))
-            jac = np.asarray(jac)
+            jac = np.asarray(_JACOBIAN(problem, jnp.asarray(u, jnp.float64),
+                                       as_float64(params), as_float64(scenarios),
+                                       as_float64(targets), definition=d))
         ident = ip.identifiability(jac, u, names)
         exact = ip.exact_report(problem, u, params, scenarios)
-        # the exact residuals: the same formula on the hard statistics
-        ex = {key: jnp.asarray(v) for key, v in exact[d].items() if key != "transient_std"}
-        exact_r = np.asarray(ip.residuals_from_pooled(ex, targets))
+        exact_r = ip.exact_residuals(exact, targets)[d]
         doc["definitions"][d] = {
-            "best": {n: best[n] for n in ("latency", "start", "loss", "u", "values")},
+            "best": {"latency": latency, "u": u.tolist(), "values": values_of(names, u),
+                     "from": origin, "loss_exact": float(np.sum(exact_r ** 2)),
+                     "loss_soft": float(np.sum(soft_r ** 2))},
+            "fallback": bool(choice["fallback"]), "fallback_reason": choice["reason"],
+            "hand_set_loss_exact": hand_losses[d],
             "per_latency": per_latency,
-            "residuals_soft": dict(zip(rnames, r[k].tolist())),
+            "residuals_soft": dict(zip(rnames, soft_r.tolist())),
             "residuals_exact": dict(zip(rnames, exact_r.tolist())),
             "loss_exact": float(np.sum(exact_r ** 2)),
+            "peaks": ip.peak_summary(exact["runs"]["peak"], r),
             "exact": exact, "jacobian": jac.tolist(), "identifiability": ident}
-        log(f"{d}: best loss {best['loss']:.2f} at latency {best['latency']} "
-            f"(exact {float(np.sum(exact_r ** 2)):.2f}); active bounds: "
+        log(f"{d}: exact loss {float(np.sum(exact_r ** 2)):.2f} (soft "
+            f"{float(np.sum(soft_r ** 2)):.2f}) at latency {latency}, from {origin}; hand-set "
+            f"exact {hand_losses[d]:.2f}; active bounds: "
             f"{[n for n, p in ident['parameters'].items() if p['active_bound']]}")
-    # the hand-set plant at the project's default latency, for comparison
-    base = problem_for(cfg, SimConfig().latency_steps)
-    u0 = ip.nominal_units(names)
-    base_exact = ip.exact_report(base, u0, params, scenarios)
-    doc["hand_set"] = {"latency": SimConfig().latency_steps, "exact": base_exact}
-    for d in cfg.definitions:
-        ex = {key: jnp.asarray(v) for key, v in base_exact[d].items() if key != "transient_std"}
-        res = np.asarray(ip.residuals_from_pooled(ex, targets))
-        doc["hand_set"][d] = {"residuals_exact": dict(zip(rnames, res.tolist())),
-                              "loss_exact": float(np.sum(res ** 2))}
     return doc
 
 
@@ -234,13 +333,25 @@ def plant_tables(values: dict) -> dict:
     return tables
 
 
+def pedestrian_factors(values: dict) -> dict:
+    """{field: factor} of every pedestrian factor (1.0 where not identified), keyed by the
+    short name (``stance_stiffness``, ``stance_damping``, ``braced_force``,
+    ``body_stiffness``, ``friction``): the fields of a future ``pedestrian`` table of
+    PlantParams. :func:`jaxslide.identify.plant.apply_values` is where they act."""
+    return {n.split(".", 1)[1]: float(values.get(n, 1.0)) for n in ip.PEDESTRIAN_ARRAYS}
+
+
 def write_outputs(cfg, doc, out_dir: Path) -> None:
     for d, res in doc["definitions"].items():
         values = res["best"]["values"]
         meta = {"source": "jaxslide calibrate plant", "definition": d,
-                "latency_steps": res["best"]["latency"], "loss": res["best"]["loss"],
-                "pedestrian_factors": {n: v for n, v in values.items()
-                                       if n in ip.PEDESTRIAN_ARRAYS}}
+                "latency_steps": int(res["best"]["latency"]),
+                "pedestrian_factors": pedestrian_factors(values),
+                "identified": list(values),
+                "loss_exact": res["loss_exact"], "loss_soft": res["best"]["loss_soft"],
+                "hand_set_loss_exact": res["hand_set_loss_exact"],
+                "fallback": res["fallback"], "fallback_reason": res["fallback_reason"],
+                "from": res["best"]["from"]}
         tables = plant_tables(values)
         write_plant(out_dir / f"plant_{d}.json", tables, meta)
         if d == cfg.primary:
@@ -248,6 +359,20 @@ def write_outputs(cfg, doc, out_dir: Path) -> None:
     (out_dir / "fit.json").write_text(json.dumps(doc, indent=1) + "\n")
     plot_fit(doc, out_dir / "fit.png")
     plot_residuals(doc, out_dir / "residuals.png")
+
+
+def peak_lines(doc) -> list[str]:
+    """The printed peak distribution per speed: fitted (each definition) and hand-set."""
+    def fmt(peaks):
+        return "  ".join(f"{s}: {p['median']:.0f} ({p['min']:.0f}-{p['max']:.0f})"
+                         for s, p in peaks.items())
+    head = ("peak arc force [N], median (min-max) per speed [m/s]; the paper: over 150 N in "
+            "most cases, no upper figure")
+    lines = [head]
+    for d, res in doc["definitions"].items():
+        lines.append(f"  fit {d:<6}  {fmt(res['peaks'])}")
+    lines.append(f"  hand-set    {fmt(doc['hand_set']['peaks'])}")
+    return lines
 
 
 def plot_fit(doc, path: Path) -> Path:
@@ -328,9 +453,15 @@ def _calibrate_plant(args) -> int:
     out = Path(args.out)
     doc = run(cfg, out, resume=args.resume)
     for d, res in doc["definitions"].items():
-        print(f"{d}: loss {res['best']['loss']:.2f} (exact {res['loss_exact']:.2f}) at latency "
+        print(f"{d}: exact loss {res['loss_exact']:.2f} (soft {res['best']['loss_soft']:.2f}; "
+              f"hand-set exact {res['hand_set_loss_exact']:.2f}) at latency "
               f"{res['best']['latency']}: " + ", ".join(
                   f"{n} = {v:.4g}" for n, v in res["best"]["values"].items()))
+        if res["fallback"]:
+            print(f"WARNING: {d}: {res['fallback_reason']}: plant_{d}.json"
+                  f"{' and plant.json' if d == cfg.primary else ''} hold the HAND-SET plant")
+    for line in peak_lines(doc):
+        print(line)
     print(f"wrote {out / 'plant.json'}, {out / 'fit.json'}, {out / 'fit.png'}, "
           f"{out / 'residuals.png'}")
     return 0
