@@ -16,7 +16,7 @@ from jaxslide.config.calibrate_plant import calibrate_plant_config_from_dict
 from jaxslide.experiments.paper_speeds import paper_speed_scenarios
 from jaxslide.identify import plant as ip
 from jaxslide.identify import plant_run
-from jaxslide.identify.plant_run import candidate_steps, fit_one, paper_params, pedestrian_factors
+from jaxslide.identify.plant_run import candidate_steps, fit_one, paper_params, plant_tables
 from jaxslide.ranges import PLANT
 from jaxslide.simulate import simulate
 from jaxslide.tune.sensitivity.jacobian import as_float64
@@ -60,21 +60,27 @@ def test_parameter_map_round_trips_and_stays_in_ranges():
         assert np.all((v >= p.low * (1 - 1e-6)) & (v <= p.high * (1 + 1e-6))), name
         np.testing.assert_allclose(ip.z_to_unit(ip.unit_to_z(u)), np.clip(
             u, ip.BOUND_MARGIN, 1 - ip.BOUND_MARGIN), atol=1e-6)  # z_to_unit: float32
-        if name not in ip.PEDESTRIAN_ARRAYS:  # plausible ⊂ allowed (the plant file's ranges)
-            table, field = name.split(".")
-            lo, hi, _ = PLANT[table][field]
-            assert lo <= p.low and p.high <= hi, name
-    assert set(ip.PEDESTRIAN_ARRAYS) <= set(ip.PARAMETERS)
+        # plausible ⊂ allowed (the plant file's ranges)
+        table, field = name.split(".")
+        if name in ip.PEDESTRIAN_FIELDS:
+            field = ip.PEDESTRIAN_FIELDS[name]
+        lo, hi, _ = PLANT[table][field]
+        assert lo <= p.low and p.high <= hi, name
+    assert set(ip.PEDESTRIAN_FIELDS) <= set(ip.PARAMETERS)
 
 
-def test_apply_values_multiplies_scenarios_and_sets_plant():
+def test_apply_values_sets_the_plant_and_its_pedestrian_factors():
+    from jaxslide.model.scenarios import with_pedestrian_model
+
     scen = paper_speed_scenarios(1, 0)
     plant = paper_params().plant
     values = {"servo.speed_bandwidth": 7.0, "pedestrian.braced_force": 1.5,
               "pedestrian.friction": 2.0}
-    new_plant, new_scen = ip.apply_values(values, plant, scen)
+    new_plant, same = ip.apply_values(values, plant, scen)
+    assert same is scen  # the rollout applies the factors
     assert float(new_plant.servo.speed_bandwidth) == 7.0
     assert new_plant.contact == plant.contact
+    new_scen = with_pedestrian_model(new_plant.pedestrian, scen)
     np.testing.assert_allclose(new_scen.ped_max_force, 1.5 * np.asarray(scen.ped_max_force))
     np.testing.assert_allclose(new_scen.friction, 2.0 * np.asarray(scen.friction))
     np.testing.assert_array_equal(new_scen.ped_stance_stiffness, scen.ped_stance_stiffness)
@@ -199,9 +205,10 @@ def test_peak_summary_and_pedestrian_factors():
     assert list(out) == ["0.5", "0.75", "1.0", "1.25"]
     assert out["0.75"] == {"min": 101.0, "median": 201.0, "mean": 201.0, "max": 301.0,
                            "above_150": pytest.approx(2 / 3)}
-    f = pedestrian_factors({"pedestrian.friction": 1.5, "servo.speed_bandwidth": 9.0})
-    assert f == {"stance_stiffness": 1.0, "stance_damping": 1.0, "braced_force": 1.0,
-                 "body_stiffness": 1.0, "friction": 1.5}
+    t = plant_tables({"pedestrian.friction": 1.5, "servo.speed_bandwidth": 9.0}, 6)
+    assert t == {"pedestrian": {"stance_stiffness": 1.0, "stance_damping": 1.0,
+                                "max_force": 1.0, "body_stiffness": 1.0, "friction": 1.5},
+                 "servo": {"speed_bandwidth": 9.0}, "loop": {"latency_steps": 6}}
 
 
 def test_command_writes_its_files(tmp_path, capsys):
@@ -230,14 +237,18 @@ def test_command_writes_its_files(tmp_path, capsys):
     assert res["loss_exact"] <= res["hand_set_loss_exact"] * (1 + 1e-5)
     assert set(res["peaks"]) == set(doc["hand_set"]["peaks"]) == {"0.5", "0.75", "1.0", "1.25"}
     plant = json.loads((out / "plant.json").read_text())
-    assert set(plant["plant"]) == {"contact"}  # the pedestrian factor is in meta
-    meta = plant["meta"]
-    assert meta["latency_steps"] == 3 and isinstance(meta["latency_steps"], int)
-    assert set(meta["pedestrian_factors"]) == {"stance_stiffness", "stance_damping",
-                                               "braced_force", "body_stiffness", "friction"}
-    assert meta["pedestrian_factors"]["friction"] == 1.0  # not identified
-    assert meta["pedestrian_factors"]["stance_stiffness"] == pytest.approx(
+    assert set(plant["plant"]) == {"contact", "pedestrian", "loop"}
+    assert plant["plant"]["loop"] == {"latency_steps": 3}
+    assert plant["plant"]["pedestrian"]["friction"] == 1.0  # not identified
+    assert plant["plant"]["pedestrian"]["stance_stiffness"] == pytest.approx(
         res["best"]["values"]["pedestrian.stance_stiffness"])
+    from jaxslide.model.plant_file import read_plants
+    from jaxslide.simulate import SimConfig
+    loaded, loop = read_plants([out / "plant.json"], sim=SimConfig(latency_steps=1))
+    assert loop.latency_steps == 3  # what --plant applies
+    assert float(loaded.pedestrian.stance_stiffness) == pytest.approx(
+        res["best"]["values"]["pedestrian.stance_stiffness"])
+    meta = plant["meta"]
     assert meta["loss_exact"] == res["loss_exact"] and meta["fallback"] == res["fallback"]
     # --resume finds every fit done and rewrites the same result
     assert main(["calibrate", "plant", "--config", str(cfg), "--out", str(out),

@@ -55,11 +55,12 @@ pedestrian.friction            μ 0.25–.35 ×0.5 – 2         log    ABS shel
                                                                   friction); the scenarios' draw ×
 =============================  =========  ===============  =====  ===================================
 
-The ``pedestrian.*`` entries are not PlantParams fields: the pedestrian lives in the
-scenarios (:data:`jaxslide.model.scenarios.PEDESTRIAN_BODY` → :class:`Scenarios` arrays), so
-they are identified as multiplicative factors on the generated arrays (``ped_stance_stiffness``,
-``ped_stance_damping``, ``ped_max_force``, ``ped_body_stiffness``, ``friction``), applied
-traceably (:func:`apply_values`); their range is the factor's, the physical values above.
+The ``pedestrian.*`` entries are the factors of the plant's pedestrian table
+(:class:`~jaxslide.model.params.PedestrianModel`: ``pedestrian.braced_force`` is its
+``max_force``, the braced force of Experiment A's braced pedestrians), which the rollout
+multiplies onto the generated arrays (``ped_stance_stiffness``, ``ped_stance_damping``,
+``ped_max_force``, ``ped_body_stiffness``, ``friction``); their range is the factor's, the
+physical values above.
 The command latency (``SimConfig.latency_steps``) is a static integer: it is identified by a
 grid over a few values, the continuous parameters fitted at each.
 
@@ -155,12 +156,12 @@ PARAMETERS = {p.name: p for p in (
     Identified("pedestrian.friction", "x", 1.0, 0.5, 2.0, True,
                "ABS on clothing textiles: mu 0.15-0.6"),
 )}
-#: The Scenarios array each pedestrian factor multiplies.
-PEDESTRIAN_ARRAYS = {
-    "pedestrian.stance_stiffness": "ped_stance_stiffness",
-    "pedestrian.stance_damping": "ped_stance_damping",
-    "pedestrian.braced_force": "ped_max_force",
-    "pedestrian.body_stiffness": "ped_body_stiffness",
+#: The PedestrianModel field (PlantParams.pedestrian) of each pedestrian factor.
+PEDESTRIAN_FIELDS = {
+    "pedestrian.stance_stiffness": "stance_stiffness",
+    "pedestrian.stance_damping": "stance_damping",
+    "pedestrian.braced_force": "max_force",
+    "pedestrian.body_stiffness": "body_stiffness",
     "pedestrian.friction": "friction",
 }
 #: Identified by default (``sensor.lag`` acts only with a non-ideal estimator).
@@ -233,15 +234,15 @@ def check_names(names, section: str = "calibrate_plant.parameters") -> tuple[str
 
 def apply_values(values: dict, plant: PlantParams, scenarios: Scenarios):
     """(plant, scenarios) with ``values`` ({name: value}, traceable) in place: PlantParams
-    fields replaced, pedestrian factors multiplied onto the scenario arrays."""
+    fields replaced, the pedestrian factors set in ``plant.pedestrian`` (the rollout applies
+    them to the scenarios; ``scenarios`` is returned as it is)."""
     for name, value in values.items():
-        if name in PEDESTRIAN_ARRAYS:
-            field = PEDESTRIAN_ARRAYS[name]
-            scenarios = scenarios.replace(**{field: getattr(scenarios, field) * value})
+        if name in PEDESTRIAN_FIELDS:
+            table, field = "pedestrian", PEDESTRIAN_FIELDS[name]
         else:
             table, field = name.split(".")
-            sub = getattr(plant, table).replace(**{field: value})
-            plant = plant.replace(**{table: sub})
+        sub = getattr(plant, table).replace(**{field: value})
+        plant = plant.replace(**{table: sub})
     return plant, scenarios
 
 

@@ -25,11 +25,10 @@ At the selected point of each definition: the exact (hard-threshold) statistics,
 forward-mode Jacobian of the normalised residuals with respect to the unit coordinates, its
 singular values and vectors and the Laplace/Fisher std (:func:`.plant.identifiability`).
 
-Outputs in DIR: ``plant.json`` (the primary definition's identified PlantParams fields, via
-:func:`jaxslide.model.plant_file.write_plant`; in its ``meta``: ``latency_steps`` (int) and
-``pedestrian_factors`` ({stance_stiffness, stance_damping, braced_force, body_stiffness,
-friction: factor}, 1.0 where not identified), which no PlantParams field holds yet: they act
-through :func:`jaxslide.identify.plant.apply_values`), ``plant_<definition>.json`` for each definition, ``fit.json``, ``fit.png`` and
+Outputs in DIR: ``plant.json`` (the primary definition's identified PlantParams fields, the
+pedestrian factors as its ``pedestrian`` table and the latency as ``loop.latency_steps``, via
+:func:`jaxslide.model.plant_file.write_plant`: ``--plant plant.json`` applies all three),
+``plant_<definition>.json`` for each definition, ``fit.json``, ``fit.png`` and
 ``residuals.png``.
 """
 
@@ -323,36 +322,31 @@ def analyse(cfg, done, params, scenarios, targets, log=print) -> dict:
     return doc
 
 
-def plant_tables(values: dict) -> dict:
-    """{table: {field: value}} of the identified PlantParams fields."""
-    tables: dict = {}
+def plant_tables(values: dict, latency: int) -> dict:
+    """{table: {field: value}} of the identified PlantParams fields, the pedestrian factors
+    (1.0 where not identified: the file then states the whole pedestrian table) and
+    ``loop.latency_steps``."""
+    tables: dict = {"pedestrian": {field: 1.0 for field in ip.PEDESTRIAN_FIELDS.values()}}
     for name, v in values.items():
-        if name not in ip.PEDESTRIAN_ARRAYS:
+        if name in ip.PEDESTRIAN_FIELDS:
+            tables["pedestrian"][ip.PEDESTRIAN_FIELDS[name]] = float(v)
+        else:
             table, field = name.split(".")
             tables.setdefault(table, {})[field] = float(v)
+    tables["loop"] = {"latency_steps": int(latency)}
     return tables
-
-
-def pedestrian_factors(values: dict) -> dict:
-    """{field: factor} of every pedestrian factor (1.0 where not identified), keyed by the
-    short name (``stance_stiffness``, ``stance_damping``, ``braced_force``,
-    ``body_stiffness``, ``friction``): the fields of a future ``pedestrian`` table of
-    PlantParams. :func:`jaxslide.identify.plant.apply_values` is where they act."""
-    return {n.split(".", 1)[1]: float(values.get(n, 1.0)) for n in ip.PEDESTRIAN_ARRAYS}
 
 
 def write_outputs(cfg, doc, out_dir: Path) -> None:
     for d, res in doc["definitions"].items():
         values = res["best"]["values"]
         meta = {"source": "jaxslide calibrate plant", "definition": d,
-                "latency_steps": int(res["best"]["latency"]),
-                "pedestrian_factors": pedestrian_factors(values),
                 "identified": list(values),
                 "loss_exact": res["loss_exact"], "loss_soft": res["best"]["loss_soft"],
                 "hand_set_loss_exact": res["hand_set_loss_exact"],
                 "fallback": res["fallback"], "fallback_reason": res["fallback_reason"],
                 "from": res["best"]["from"]}
-        tables = plant_tables(values)
+        tables = plant_tables(values, res["best"]["latency"])
         write_plant(out_dir / f"plant_{d}.json", tables, meta)
         if d == cfg.primary:
             write_plant(out_dir / "plant.json", tables, meta)
