@@ -582,6 +582,10 @@ def build_parser() -> argparse.ArgumentParser:
     _add_export_parser(sub)
     _add_hil_parser(sub)
     _add_render_parser(sub)
+    cal = sub.add_parser("calibrate", help="identify the plant or the bumper sensor (issue 15)")
+    cal_sub = cal.add_subparsers(dest="calibrate", required=True)
+    from jaxslide.identify import sensor as identify_sensor
+    identify_sensor.add_parser(cal_sub)
     return parser
 
 

@@ -1,0 +1,68 @@
+"""The documented sensor fit (README "Sensor calibration from the published estimator") and
+Experiment A with the published estimator in the loop, before and after it, on this CPU.
+
+    JAXSLIDE_REFERENCE=../shared/reference python benchmarks/calibrate_sensor.py \
+        [--out results/calibrate_sensor] [--json benchmarks/results/calibrate_sensor_cpu.json]
+
+Runs ``jaxslide calibrate sensor --config configs/calibrate_sensor.toml``, imports the
+published network (``jaxslide estimator import-tflite``) and runs ``jaxslide experiment
+paper-speeds --controllers sliding_ds --estimators ideal lstm`` on the default plant and
+with ``--plant DIR/sensor.json``. Skips with a message where the reference file is absent.
+"""
+
+import argparse
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from jaxslide import cli  # noqa: E402
+from jaxslide.identify import sensor as S  # noqa: E402
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--out", default=str(ROOT / "results" / "calibrate_sensor"))
+    parser.add_argument("--json", default=str(ROOT / "benchmarks" / "results"
+                                              / "calibrate_sensor_cpu.json"))
+    parser.add_argument("--config", default=str(ROOT / "configs" / "calibrate_sensor.toml"))
+    args = parser.parse_args()
+    config = S.load_sensor_fit_config(args.config)
+    if not config.tflite_path().is_file():
+        print(f"skipped: the published estimator {config.tflite_path()} is absent")
+        return 0
+    out = Path(args.out)
+    t0 = time.perf_counter()
+    if cli.main(["calibrate", "sensor", "--config", args.config, "--out", str(out / "fit")]):
+        return 1
+    fit_seconds = time.perf_counter() - t0
+    weights = out / "published_lstm.npz"
+    if cli.main(["estimator", "import-tflite", str(config.tflite_path()), "--out",
+                 str(weights)]):
+        return 1
+    experiments = {}
+    for name, plant in (("default", []), ("fitted", ["--plant", str(out / "fit" / "sensor.json")])):
+        t1 = time.perf_counter()
+        if cli.main(["experiment", "paper-speeds", "--controllers", "sliding_ds",
+                     "--estimators", "ideal", "lstm", "--estimator-weights", str(weights),
+                     "--no-plots", "--out", str(out / f"paper_speeds_{name}"), *plant]):
+            return 1
+        rows = json.loads((out / f"paper_speeds_{name}" / "results.json").read_text())
+        experiments[name] = {"seconds": time.perf_counter() - t1, "rows": rows}
+    fit = json.loads((out / "fit" / "fit.json").read_text())
+    result = {"benchmark": "calibrate_sensor", "machine": platform.processor() or
+              platform.machine(), "command": "jaxslide calibrate sensor --config "
+              "configs/calibrate_sensor.toml --out DIR", "fit_seconds": fit_seconds,
+              "fit": fit, "paper_speeds": experiments}
+    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.json).write_text(json.dumps(result, indent=1) + "\n")
+    print(f"wrote {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

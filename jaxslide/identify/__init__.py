@@ -1,0 +1,1 @@
+"""System identification of the plant and the bumper sensor (issue 15)."""

@@ -1,0 +1,696 @@
+"""The real bumper from the published estimator: fit the simulated sensor model so that the
+paper's network, fed our readings of the calibration grid, recovers the applied wrench.
+
+``jaxslide calibrate sensor --config configs/calibrate_sensor.toml --out DIR`` (issue 15, part 2).
+
+The published LSTM (``qolo_bumper_lstm.tflite``, imported by
+:mod:`jaxslide.estimation.tflite_import`) was trained on the real Qolo's bumper: it is a model
+of the inverse of the real sensor. Feeding it the readings of our planar sensor model
+(:func:`jaxslide.estimation.calibration.on_board_reading`: bypass, lag, cross-talk, lever-arm
+moments, noise) of the paper's 9 × 4 grid procedure and asking it to return the applied wrench
+(F_x, F_y, M_z) is a loss on the sensor parameters θ:
+
+    L(θ) = mean over windows and components k of ((net(R_θ(window)) − applied)_k / σ_k)²
+
+with σ = the paper's Table I RNN test std (9.99 N, 14.99 N, 0.82 N·m): the residuals are in
+units of the error the network makes on the real bumper, so L ≈ 3 would be "as good as on the
+real sensor". The network's input is what the published runtime feeds it (its
+``bumper_prediction.py`` / ``prediction_model/nn.py``): the raw reading less the start-up
+offset, in N and N·m, 6 samples oldest first, zeros before the first (our window is
+:func:`jaxslide.estimation.lstm.predict` with the imported scales 1).
+
+θ lives in a box of *physically plausible* values (:data:`PLAUSIBLE`, narrower than the
+allowed :data:`jaxslide.ranges.SENSOR`; each with its reason) through the sin map of
+:mod:`jaxslide.tune.gains` (θ = lo + (hi − lo)(1 + sin z) / 2), and is fitted by optax Adam
+on z from several starts, ``jax.grad`` through the reading model and the network.
+
+``contact_height`` is the shift of the whole shell (the grid's rows and the pedestrian's shin
+contact) along z_R relative to the sensor origin: a grid row at nominal height h is read at
+h + contact_height, and the simulator's shin contact sits at contact_height (the default 0:
+the grid spans -0.05 … 0.10 m around the sensor, :mod:`jaxslide.estimation.calibration`).
+The offset the runtime removes at start (``offset_scale``) is not identifiable here: the
+calibration recordings and the robot both remove it, and the network expects zero at rest (its
+output for a zero window is (0.15 N, 0.39 N, -0.03 N·m)); it is left at its value.
+
+Identifiability: the Jacobian J of the residuals with respect to the *unit-scaled* parameters
+u = (θ − lo) / (hi − lo) at the best fit (forward mode), its singular values and right
+singular vectors, and the Laplace approximation cov(u) = s² (JᵀJ)⁻¹, s² = RSS / (N − p)
+(residual variance). The residuals of one recording are strongly correlated in time, so the
+Laplace std is a lower bound; the singular values say which directions the data pin down.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import time
+from pathlib import Path
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxslide.config.calibration import PROFILES, CalibrationConfig
+from jaxslide.config.read import as_float, load
+from jaxslide.geometry import BumperGeometry, contact_wrench
+from jaxslide.model.params import BumperSensor
+from jaxslide.ranges import SENSOR
+from jaxslide.validate import (ConfigError, check_choices, check_number, check_unknown)
+
+#: The paper's Table I, RNN test: error (mean, std) per component (F_x [N], F_y [N], M_z [N·m]).
+PAPER_RNN_TEST = {"F_x": (-0.16, 9.99), "F_y": (-4.36, 14.99), "M_z": (0.10, 0.82)}
+AXES = ("F_x", "F_y", "M_z")
+#: Residual scale σ per component: the paper's RNN test std [N, N, N·m].
+RESIDUAL_SCALE = np.array([9.99, 14.99, 0.82], np.float32)
+#: Repository root (the default tflite path is relative to it).
+REPO_ROOT = Path(__file__).resolve().parents[2]
+DEFAULT_TFLITE = "../shared/reference/qolo_bumper_lstm.tflite"
+
+#: Physically plausible range of each fitted sensor field, (lo, hi, reason). Sources: the
+#: paper (§ "Non-linear compliance compensation": a 900 g ABS shell on a Botasys Rokubi 2.0 at
+#: the centre of the semicircular bumper, mounted through padding and spring-loaded screws at
+#: each side that release part of the load to the frame), the README's physical model
+#: (r_b = 0.33 m, padding 4 N/mm) and SPEC §6.
+PLAUSIBLE = {
+    "contact_height": (-0.15, 0.15,
+                       "the shell is a band around the sensor: 0.9 kg of ~3 mm ABS "
+                       "(1.04 g/cm³) over the half-circumference π·0.33 m = 1.04 m is "
+                       "~0.28 m tall, so its rows lie within about ±0.14 m of the sensor"),
+    "bypass_base": (0.0, 0.35,
+                    "padding and the side screws carry part of the load in parallel, but "
+                    "the sensor must see most of a frontal push (the paper's estimator "
+                    "recovers ~150 N pushes with ~10 N error)"),
+    "bypass_side": (0.0, 0.35,
+                    "the screws sit at the sides: more bypass towards |γ| = π/2, at most "
+                    "as much again as at the front (sum of fractions < 1, ranges.SENSOR)"),
+    "bypass_stiffening": (0.0, 0.25,
+                          "the padding stiffens with force (foam: a few times its initial "
+                          "stiffness at full compression), taking up to a quarter more"),
+    "bypass_moment": (0.0, 0.5,
+                      "the moment about z_S is carried by the side screws' lever arm "
+                      "(~r_b) more than the force: up to half extra off-centre"),
+    "lag": (0.002, 0.05,
+            "shell 0.9 kg on 4 N/mm padding: √(k/m) = 67 rad/s, 1/ω = 15 ms; with the "
+            "padding's damping the first-order delay lies between the sensor's own filter "
+            "(~2 ms at its 400+ Hz rate) and 50 ms"),
+    "crosstalk": (0.0, 0.10,
+                  "6-axis F/T sensors state cross-talk of a few % of full scale; a shell mount "
+                  "tilted by up to 5° adds sin 5° ≈ 0.09 of the force to the other axes"),
+}
+#: Fields fitted by default.
+DEFAULT_FITTED = tuple(PLAUSIBLE)
+#: Margin inside [0, 1] for a start's unit value (arcsin is infinite at ±1).
+START_MARGIN = 1e-3
+
+
+# ---------------------------------------------------------------------------------------
+# Config
+
+
+@dataclasses.dataclass(frozen=True)
+class SensorFitConfig:
+    """Validated ``configs/calibrate_sensor.toml``.
+
+    tflite: the published network's file (relative: to the repository root)
+    fitted: the sensor fields fitted, a subset of :data:`PLAUSIBLE`
+    bounds: (name, lo, hi) overrides of :data:`PLAUSIBLE`, each inside ranges.SENSOR
+    fit_seed, heldout_seed: calibration seeds of the fitted grid and of the held-out grid
+    duration: seconds per recording [s];  repetitions: recordings per grid point and profile
+    profiles: force profiles (subset of calibration.PROFILES)
+    stride: a window every ``stride`` samples (200 Hz) enters the loss
+    starts: fits from this many starts (the first is the default sensor);  seed: their draws
+    steps: Adam steps per start;  learning_rate: Adam's step on z
+    lag_substeps: sub-steps of the sensor lag per 400 Hz sample
+    sensor: base values of every BumperSensor field (the unfitted keep them)
+    """
+
+    tflite: str = DEFAULT_TFLITE
+    fitted: tuple[str, ...] = DEFAULT_FITTED
+    bounds: tuple[tuple[str, float, float], ...] = ()
+    fit_seed: int = 0
+    heldout_seed: int = 1
+    duration: float = 4.0
+    repetitions: int = 1
+    profiles: tuple[str, ...] = PROFILES
+    stride: int = 2
+    starts: int = 4
+    seed: int = 0
+    steps: int = 150
+    learning_rate: float = 0.05
+    lag_substeps: int = 4
+    sensor: BumperSensor = BumperSensor()
+
+    def box(self) -> dict[str, tuple[float, float]]:
+        """name → (lo, hi) of each fitted field."""
+        box = {n: PLAUSIBLE[n][:2] for n in self.fitted}
+        for name, lo, hi in self.bounds:
+            if name in box:
+                box[name] = (lo, hi)
+        return box
+
+    def tflite_path(self) -> Path:
+        """The network's file: ``tflite`` (relative: to the repository root); with the
+        default value and ``$JAXSLIDE_REFERENCE`` set (the tests' convention, for a checkout
+        whose ``../shared`` is elsewhere), that folder's file."""
+        env = os.environ.get("JAXSLIDE_REFERENCE")
+        if self.tflite == DEFAULT_TFLITE and env:
+            return Path(env) / Path(DEFAULT_TFLITE).name
+        p = Path(self.tflite)
+        return p if p.is_absolute() else REPO_ROOT / p
+
+
+_RANGES = {
+    "fit_seed": (0, 2**31 - 1, True), "heldout_seed": (0, 2**31 - 1, True),
+    "duration": (1.0, 60.0, False), "repetitions": (1, 10, True), "stride": (1, 100, True),
+    "starts": (1, 64, True), "seed": (0, 2**31 - 1, True), "steps": (0, 100000, True),
+    "learning_rate": (1e-5, 1.0, False), "lag_substeps": (1, 16, True),
+}
+
+
+def sensor_fit_config_from_dict(table: dict[str, Any]) -> SensorFitConfig:
+    """The checked :class:`SensorFitConfig` of a parsed TOML table (errors name the field,
+    the value and the range)."""
+    section = "calibrate_sensor"
+    known = set(_RANGES) | {"tflite", "fitted", "profiles", "bounds", "sensor"}
+    check_unknown(section, table, known)
+    kw: dict[str, Any] = {}
+    for name, (lo, hi, integer) in _RANGES.items():
+        if name in table:
+            value = table[name] if integer else as_float(table[name])
+            kw[name] = check_number(section, name, value, lo, hi, integer=integer)
+    if "tflite" in table:
+        if not isinstance(table["tflite"], str) or not table["tflite"]:
+            raise ConfigError(f"{section}.tflite: expected a file path, got {table['tflite']!r}")
+        kw["tflite"] = table["tflite"]
+    for name, allowed in (("fitted", tuple(PLAUSIBLE)), ("profiles", PROFILES)):
+        if name in table:
+            values = table[name]
+            if not isinstance(values, list) or not values:
+                raise ConfigError(f"{section}.{name}: expected a non-empty list of "
+                                  f"{list(allowed)}, got {values!r}")
+            check_choices(section, name, values, allowed)
+            if len(set(values)) != len(values):
+                raise ConfigError(f"{section}.{name}: repeated entries in {values}")
+            kw[name] = tuple(values)
+    if "bounds" in table:
+        bounds = table["bounds"]
+        if not isinstance(bounds, dict):
+            raise ConfigError(f"[{section}.bounds] must be a table of name = [lo, hi], "
+                              f"got {bounds!r}")
+        check_unknown(f"{section}.bounds", bounds, PLAUSIBLE)
+        out = []
+        for name, pair in bounds.items():
+            lo_a, hi_a = SENSOR[name].lo, SENSOR[name].hi
+            if (not isinstance(pair, list) or len(pair) != 2):
+                raise ConfigError(f"{section}.bounds.{name}: expected [lo, hi], got {pair!r}")
+            lo = check_number(f"{section}.bounds", f"{name}[0]", as_float(pair[0]), lo_a, hi_a)
+            hi = check_number(f"{section}.bounds", f"{name}[1]", as_float(pair[1]), lo_a, hi_a)
+            if not lo < hi:
+                raise ConfigError(f"{section}.bounds.{name} = {pair}: lo must be below hi")
+            out.append((name, float(lo), float(hi)))
+        kw["bounds"] = tuple(out)
+    if "sensor" in table:
+        values = table["sensor"]
+        if not isinstance(values, dict):
+            raise ConfigError(f"[{section}.sensor] must be a table, got {values!r}")
+        check_unknown(f"{section}.sensor", values, SENSOR)
+        fields = {}
+        for name, value in values.items():
+            fields[name] = float(check_number(f"{section}.sensor", name, as_float(value),
+                                              SENSOR[name].lo, SENSOR[name].hi))
+        kw["sensor"] = BumperSensor().replace(**fields)
+    config = SensorFitConfig(**kw)
+    for name, (lo, hi) in config.box().items():
+        default = float(getattr(config.sensor, name))
+        if not lo <= default <= hi:
+            # The first start is the base sensor; outside the box it would be clipped silently.
+            raise ConfigError(f"{section}.sensor.{name} = {default} is outside its fit range "
+                              f"[{lo}, {hi}] (set [{section}.bounds] or the base value)")
+    return config
+
+
+def load_sensor_fit_config(path) -> SensorFitConfig:
+    return load(path, sensor_fit_config_from_dict)
+
+
+def config_to_dict(config: SensorFitConfig) -> dict[str, Any]:
+    d = {f.name: getattr(config, f.name) for f in dataclasses.fields(config) if f.name != "sensor"}
+    d["fitted"], d["profiles"] = list(config.fitted), list(config.profiles)
+    d["bounds"] = {n: [lo, hi] for n, lo, hi in config.bounds}
+    d["sensor"] = sensor_dict(config.sensor)
+    return d
+
+
+def sensor_dict(sensor: BumperSensor) -> dict[str, float]:
+    return {f.name: float(getattr(sensor, f.name)) for f in dataclasses.fields(sensor)}
+
+
+# ---------------------------------------------------------------------------------------
+# The calibration grid as arrays, and the reading model
+
+
+class GridData(NamedTuple):
+    """The applied side of a calibration grid (the paper's procedure, SPEC §8).
+
+    angle: (S,) contact angle γ [rad];  height: (S,) nominal row height [m]
+    normal, friction: (S, T400) applied f_n, f_t at 400 Hz [N]
+    noise: (S, T200, 6) standard-normal draws of the sensor noise
+    applied: (S, T200, 3) reference wrench (F_x, F_y, M_z) in S [N, N, N·m]
+    profile: (S,) profile index into calibration.PROFILES
+    """
+
+    angle: np.ndarray
+    height: np.ndarray
+    normal: np.ndarray
+    friction: np.ndarray
+    noise: np.ndarray
+    applied: np.ndarray
+    profile: np.ndarray
+
+
+def calibration_config(config: SensorFitConfig, seed: int) -> CalibrationConfig:
+    """The calibration procedure's settings of one grid (the default 9 × 4 grid)."""
+    return CalibrationConfig(duration=config.duration, repetitions=config.repetitions,
+                             profiles=config.profiles, seed=seed,
+                             lag_substeps=config.lag_substeps, sensor=config.sensor)
+
+
+def grid_data(cal: CalibrationConfig) -> GridData:
+    """The training recordings (stream 0) of ``cal``'s grid, exactly the forces and noise
+    draws :func:`jaxslide.estimation.calibration.generate_calibration` uses for them."""
+    from jaxslide.estimation import calibration as c
+
+    parts = []
+    angles, heights = c.grid_angles(cal), np.asarray(cal.heights, float)
+    for profile in cal.profiles:
+        pid = PROFILES.index(profile)
+        a_idx, h_idx, _ = np.meshgrid(np.arange(angles.size), np.arange(heights.size),
+                                      np.arange(cal.repetitions), indexing="ij")
+        a_idx, h_idx = a_idx.ravel(), h_idx.ravel()
+        count = a_idx.size
+        normal, friction = c.profile_forces(
+            profile, np.random.default_rng([cal.seed, 0, pid]), count, cal)
+        noise = np.random.default_rng([cal.seed, 0, pid, 1]).standard_normal(
+            (count, cal.samples, 6), np.float32)
+        angle = angles[a_idx].astype(np.float32)
+        applied = np.asarray(contact_wrench(jnp.asarray(angle)[:, None],
+                                            normal[:, ::c.DECIMATION].astype(np.float32),
+                                            friction[:, ::c.DECIMATION].astype(np.float32),
+                                            cal.geometry), np.float32)
+        parts.append(GridData(angle, heights[h_idx].astype(np.float32),
+                              normal.astype(np.float32), friction.astype(np.float32), noise,
+                              applied, np.full(count, pid, np.int32)))
+    return GridData(*(np.concatenate(f) for f in zip(*parts)))
+
+
+def readings(sensor: BumperSensor, geometry: BumperGeometry, grid: GridData,
+             substeps: int = 4):
+    """(S, T200, 6) our on-board reading of the grid for ``sensor``; the rows sit at
+    nominal height + ``sensor.contact_height`` (the shell shifted against the sensor)."""
+    from jaxslide.estimation.calibration import on_board_reading
+
+    height = jnp.asarray(grid.height) + sensor.contact_height
+    return on_board_reading(sensor, geometry, jnp.asarray(grid.angle), height,
+                            jnp.asarray(grid.normal), jnp.asarray(grid.friction),
+                            jnp.asarray(grid.noise), substeps=substeps)
+
+
+def windows(reading, stride: int = 1):
+    """(S, T, 6) → (S, ⌈T / stride⌉, 6, 6): the 6-sample window ending at every
+    ``stride``-th sample, oldest first, zeros before the recording starts (as the runtime
+    and :func:`jaxslide.estimation.dataset.windows`)."""
+    from jaxslide.estimation.lstm import WINDOW
+
+    padded = jnp.concatenate([jnp.zeros(reading.shape[:1] + (WINDOW - 1, reading.shape[-1]),
+                                        reading.dtype), reading], 1)
+    t = reading.shape[1]
+    stacked = jnp.stack([padded[:, k:k + t] for k in range(WINDOW)], 2)  # (S, T, 6, 6)
+    return stacked[:, ::stride]
+
+
+# ---------------------------------------------------------------------------------------
+# The fit
+
+
+class Problem(NamedTuple):
+    """What the loss needs. ``estimate``: windows (..., 6, 6) → (..., K); ``target``:
+    (S, ⌈T / stride⌉, K); ``scale``: (K,) residual units."""
+
+    base: BumperSensor
+    geometry: BumperGeometry
+    grid: GridData
+    names: tuple
+    lo: np.ndarray
+    hi: np.ndarray
+    estimate: Callable
+    target: Any
+    scale: np.ndarray
+    stride: int
+    substeps: int
+
+
+def make_problem(config: SensorFitConfig, grid: GridData, estimate: Callable, target=None,
+                 scale=RESIDUAL_SCALE, geometry: BumperGeometry = BumperGeometry()) -> Problem:
+    """The fit of ``config``'s fields on ``grid``; ``target`` defaults to the applied wrench
+    (the published network's task), ``scale`` to the paper's Table I RNN test std."""
+    box = config.box()
+    names = tuple(config.fitted)
+    if target is None:
+        target = grid.applied[:, ::config.stride]
+    return Problem(config.sensor, geometry, grid, names,
+                   np.array([box[n][0] for n in names], np.float32),
+                   np.array([box[n][1] for n in names], np.float32),
+                   estimate, jnp.asarray(target), jnp.asarray(scale, jnp.float32),
+                   config.stride, config.lag_substeps)
+
+
+def sensor_of(problem: Problem, theta) -> BumperSensor:
+    return problem.base.replace(**{n: theta[i] for i, n in enumerate(problem.names)})
+
+
+def theta_of_unit(problem: Problem, u):
+    return problem.lo + (problem.hi - problem.lo) * u
+
+
+def unit_of_theta(problem: Problem, theta) -> np.ndarray:
+    return (np.asarray(theta, np.float64) - problem.lo) / (problem.hi - problem.lo)
+
+
+def unit_of_z(z):
+    """u(z) = (1 + sin z) / 2 (the sin map of :mod:`jaxslide.tune.gains`)."""
+    from jaxslide.tune.gains import unit
+    return unit(z)
+
+
+def z_of_unit(u) -> np.ndarray:
+    from jaxslide.tune.gains import from_unit
+    return from_unit(np.asarray(u, np.float64), START_MARGIN)
+
+
+def estimates(problem: Problem, theta):
+    """(S, ⌈T / stride⌉, K) the estimator's output on our readings for θ."""
+    reading = readings(sensor_of(problem, theta), problem.geometry, problem.grid,
+                       problem.substeps)
+    return problem.estimate(windows(reading, problem.stride))
+
+
+def residuals_of_unit(problem: Problem, u):
+    """(S · ⌈T / stride⌉ · K,) residuals (estimate − target) / scale at unit values u."""
+    est = estimates(problem, theta_of_unit(problem, u))
+    return ((est - problem.target) / problem.scale).reshape(-1)
+
+
+def loss_of_unit(problem: Problem, u):
+    """Mean over windows of Σ_k r_k² (≈ K where the errors are the paper's std)."""
+    r = residuals_of_unit(problem, u)
+    return jnp.sum(r ** 2) / (r.shape[0] / problem.scale.shape[0])
+
+
+def loss_of_z(problem: Problem, z):
+    return loss_of_unit(problem, unit_of_z(z))
+
+
+class StartResult(NamedTuple):
+    start_unit: np.ndarray
+    unit: np.ndarray
+    loss_history: np.ndarray
+    seconds: float
+
+
+def fit(problem: Problem, starts_unit: np.ndarray, steps: int, learning_rate: float,
+        progress: Callable | None = None) -> list[StartResult]:
+    """Adam on z (cosine-decayed step) from each start (rows of ``starts_unit``, unit
+    values); the best iterate of each start is kept."""
+    import optax
+
+    value_and_grad = jax.jit(jax.value_and_grad(lambda z: loss_of_z(problem, z)))
+    # Cosine decay to 5 % of the step: a constant step circles the minimum at its own size in
+    # the ill-conditioned directions (the bypass terms trade off against each other).
+    opt = optax.adam(optax.cosine_decay_schedule(learning_rate, max(steps, 1), alpha=0.05))
+    results = []
+    for k, u0 in enumerate(np.asarray(starts_unit)):
+        t0 = time.perf_counter()
+        z = jnp.asarray(z_of_unit(u0), jnp.float32)
+        state = opt.init(z)
+        best_loss, best_z, history = math.inf, z, []
+        for step in range(steps + 1):
+            value, grad = value_and_grad(z)
+            value = float(value)
+            history.append(value)
+            if value < best_loss:
+                best_loss, best_z = value, z
+            if step == steps:
+                break
+            updates, state = opt.update(grad, state, z)
+            z = optax.apply_updates(z, updates)
+            if progress is not None:
+                progress(k, step, value)
+        results.append(StartResult(np.asarray(u0), np.asarray(unit_of_z(best_z)),
+                                   np.asarray(history), time.perf_counter() - t0))
+    return results
+
+
+def start_units(problem: Problem, count: int, seed: int) -> np.ndarray:
+    """(count, p) unit starts: the base sensor first, then uniform draws."""
+    first = np.clip(unit_of_theta(problem, [float(getattr(problem.base, n))
+                                            for n in problem.names]), 0.0, 1.0)
+    rng = np.random.default_rng([seed, 15])
+    draws = rng.uniform(0.05, 0.95, (count - 1, len(problem.names)))
+    return np.concatenate([first[None], draws]) if count > 1 else first[None]
+
+
+def identifiability(problem: Problem, u) -> dict[str, Any]:
+    """Jacobian of the residuals w.r.t. the unit-scaled parameters at u (forward mode):
+    singular values, right singular vectors and the Laplace std s·√diag((JᵀJ)⁻¹), in unit
+    and in physical values."""
+    u = jnp.asarray(u, jnp.float32)
+    res = jax.jit(lambda v: residuals_of_unit(problem, v))
+    r = np.asarray(res(u), np.float64)
+    jac = np.asarray(jax.jit(jax.jacfwd(res))(u), np.float64)
+    n, p = jac.shape
+    s2 = float(r @ r) / max(n - p, 1)
+    _, sv, vt = np.linalg.svd(jac, full_matrices=False)
+    info = jac.T @ jac
+    cov = s2 * np.linalg.pinv(info, rcond=1e-12)
+    std_u = np.sqrt(np.clip(np.diag(cov), 0.0, None))
+    span = problem.hi.astype(np.float64) - problem.lo
+    corr = cov / np.maximum(np.outer(std_u, std_u), 1e-300)
+    return {"residuals": int(n), "residual_variance": s2,
+            "singular_values": sv.tolist(),
+            "condition_number": float(sv[0] / sv[-1]) if sv[-1] > 0 else math.inf,
+            "right_singular_vectors": {f"v{k}": dict(zip(problem.names, vt[k].tolist()))
+                                       for k in range(p)},
+            "laplace_std_unit": dict(zip(problem.names, std_u.tolist())),
+            "laplace_std": dict(zip(problem.names, (std_u * span).tolist())),
+            "correlation": {a: dict(zip(problem.names, corr[i].tolist()))
+                            for i, a in enumerate(problem.names)}}
+
+
+def error_stats(est: np.ndarray, applied: np.ndarray, profile: np.ndarray) -> dict[str, Any]:
+    """Error (estimate − applied) mean and std per component, pooled and per profile."""
+    def stats(e):
+        return {a: {"mean": float(e[..., k].mean()), "std": float(e[..., k].std())}
+                for k, a in enumerate(AXES)}
+
+    err = np.asarray(est, np.float64) - np.asarray(applied, np.float64)
+    out = {"pooled": stats(err)}
+    for pid in np.unique(profile):
+        out[PROFILES[int(pid)]] = stats(err[profile == pid])
+    return out
+
+
+# ---------------------------------------------------------------------------------------
+# The command
+
+
+def _network(config: SensorFitConfig):
+    from jaxslide.estimation import lstm
+    from jaxslide.estimation.tflite_import import import_tflite
+
+    path = config.tflite_path()
+    if not path.is_file():
+        raise FileNotFoundError(
+            f"the published estimator {path} does not exist (config field 'tflite', relative "
+            f"to the repository root {REPO_ROOT}, or $JAXSLIDE_REFERENCE for the default; "
+            "it is the paper's "
+            "qolo_bumper_lstm.tflite, see ../shared/reference/README.md)")
+    weights = import_tflite(path)
+    return weights, (lambda w: lstm.predict(weights, w))
+
+
+def _plot(path: Path, grid: GridData, before: np.ndarray, after: np.ndarray, stride: int,
+          recording: int) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    applied = grid.applied[:, ::stride]
+    fig, axes = plt.subplots(2, 3, figsize=(13, 7))
+    t = np.arange(applied.shape[1]) * stride / 200.0
+    for k, axis in enumerate(AXES):
+        ax = axes[0, k]
+        ax.plot(t, applied[recording, :, k], "k", lw=1.2, label="applied")
+        ax.plot(t, before[recording, :, k], "tab:red", lw=0.9, label="network, default sensor")
+        ax.plot(t, after[recording, :, k], "tab:blue", lw=0.9, label="network, fitted sensor")
+        ax.set_title(f"{axis}: one held-out recording (γ = "
+                     f"{np.degrees(grid.angle[recording]):.0f}°, h = "
+                     f"{grid.height[recording]:+.2f} m, {PROFILES[grid.profile[recording]]})",
+                     fontsize=8)
+        ax.set_xlabel("t [s]")
+        ax = axes[1, k]
+        a = applied[..., k].ravel()
+        for est, c, lab in ((before, "tab:red", "default"), (after, "tab:blue", "fitted")):
+            ax.plot(a[::7], est[..., k].ravel()[::7], ".", ms=1.5, color=c, alpha=0.4,
+                    label=lab)
+        lim = [a.min(), a.max()]
+        ax.plot(lim, lim, "k--", lw=0.8)
+        ax.set_xlabel(f"applied {axis}")
+        ax.set_ylabel(f"estimated {axis}")
+    axes[0, 0].legend(fontsize=7)
+    axes[1, 0].legend(fontsize=7, markerscale=6)
+    fig.suptitle("The published network on our simulated readings of the held-out grid")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def run(config: SensorFitConfig, out: Path, log=print) -> dict[str, Any]:
+    """The whole command: fit, held-out evaluation, identifiability, files. Returns fit.json's
+    content."""
+    from jaxslide.model.plant_file import write_plant
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    weights, net = _network(config)
+    t0 = time.perf_counter()
+    grid = grid_data(calibration_config(config, config.fit_seed))
+    held = grid_data(calibration_config(config, config.heldout_seed))
+    problem = make_problem(config, grid, net)
+    held_problem = problem._replace(grid=held, target=jnp.asarray(held.applied[:, ::config.stride]))
+    log(f"grid: {grid.angle.size} recordings × {grid.applied.shape[1]} samples (fit, seed "
+        f"{config.fit_seed}), the same held out (seed {config.heldout_seed}); fitting "
+        f"{', '.join(problem.names)}")
+
+    starts = start_units(problem, config.starts, config.seed)
+
+    def progress(k, step, value):
+        if step % 25 == 0:
+            log(f"  start {k}: step {step:4d}  loss {value:.4f}")
+
+    results = fit(problem, starts, config.steps, config.learning_rate, progress)
+    best = min(range(len(results)), key=lambda k: results[k].loss_history.min())
+    u_best = results[best].unit
+    theta_best = np.asarray(theta_of_unit(problem, u_best), np.float64)
+    fitted = problem.base.replace(**{n: float(theta_best[i]) for i, n in enumerate(problem.names)})
+    u_default = starts[0]
+    estimate = jax.jit(lambda grid, u: estimates(problem._replace(grid=grid),
+                                                 theta_of_unit(problem, u)))
+
+    def est_on(p, u):
+        return np.asarray(estimate(p.grid, jnp.asarray(u, jnp.float32)))
+
+    errors = {}
+    arrays = {}
+    for split, p, g in (("fit", problem, grid), ("heldout", held_problem, held)):
+        for which, u in (("default", u_default), ("fitted", u_best)):
+            est = est_on(p, u)
+            arrays[(split, which)] = est
+            errors[f"{split}/{which}"] = error_stats(est, g.applied[:, ::config.stride],
+                                                     np.repeat(g.profile[:, None],
+                                                               est.shape[1], 1))
+    scale = np.asarray(problem.scale)
+    held_loss = {w: float(np.mean(np.sum(((arrays[("heldout", w)] - np.asarray(held_problem.target))
+                                           / scale) ** 2, -1)))
+                 for w in ("default", "fitted")}
+    ident = identifiability(problem, u_best)
+    seconds = time.perf_counter() - t0
+
+    meta = {"source": "jaxslide calibrate sensor (issue 15, part 2): the simulated sensor "
+                      "fitted so that the published LSTM recovers the applied wrench from "
+                      "our readings of the 9 × 4 calibration grid",
+            "tflite": str(config.tflite_path().name), "fitted": list(problem.names),
+            "heldout_loss": held_loss["fitted"]}
+    write_plant(out / "sensor.json",
+                {"sensor": {n: float(getattr(fitted, n)) for n in problem.names}}, meta=meta)
+    report = {
+        "format": "jaxslide-calibrate-sensor", "version": 1,
+        "config": config_to_dict(config),
+        "loss": "mean over windows of Σ_k ((network − applied)_k / σ_k)², σ = paper Table I "
+                "RNN test std (9.99 N, 14.99 N, 0.82 N·m): 3 = the paper's errors",
+        "plausible_ranges": {n: {"lo": float(problem.lo[i]), "hi": float(problem.hi[i]),
+                                 "reason": PLAUSIBLE[n][2]}
+                             for i, n in enumerate(problem.names)},
+        "default": {n: float(getattr(problem.base, n)) for n in problem.names},
+        "fitted": {n: float(theta_best[i]) for i, n in enumerate(problem.names)},
+        "fitted_unit": dict(zip(problem.names, np.asarray(u_best).tolist())),
+        "at_bound": [n for i, n in enumerate(problem.names)
+                     if min(u_best[i], 1 - u_best[i]) < 0.01],
+        "best_start": best,
+        "starts": [{"start": dict(zip(problem.names,
+                                      np.asarray(theta_of_unit(problem, r.start_unit)).tolist())),
+                    "end": dict(zip(problem.names,
+                                    np.asarray(theta_of_unit(problem, r.unit)).tolist())),
+                    "loss_start": float(r.loss_history[0]),
+                    "loss_best": float(r.loss_history.min()), "seconds": r.seconds}
+                   for r in results],
+        "loss_fit": {"default": float(results[0].loss_history[0]),
+                     "fitted": float(results[best].loss_history.min())},
+        "loss_heldout": held_loss,
+        "errors": errors,
+        "paper_rnn_test": {a: {"mean": m, "std": s} for a, (m, s) in PAPER_RNN_TEST.items()},
+        "identifiability": ident,
+        "seconds": seconds,
+    }
+    (out / "fit.json").write_text(json.dumps(report, indent=1) + "\n")
+    # The plotted recording: a mid-row, off-centre slow push.
+    pick = int(np.argmax((held.profile == 0) & (np.abs(held.angle - np.pi / 6) < 0.2)))
+    _plot(out / "errors.png", held, arrays[("heldout", "default")],
+          arrays[("heldout", "fitted")], config.stride, pick)
+    log(format_summary(report))
+    return report
+
+
+def format_summary(report: dict) -> str:
+    lines = ["held-out grid: the published network's error (estimate − applied), mean ± std",
+             f"{'':8s} {'default sensor':>18s} {'fitted sensor':>18s} {'paper RNN test':>16s}"]
+    for a in AXES:
+        d = report["errors"]["heldout/default"]["pooled"][a]
+        f = report["errors"]["heldout/fitted"]["pooled"][a]
+        m, s = PAPER_RNN_TEST[a]
+        lines.append(f"{a:8s} {d['mean']:+8.2f} ± {d['std']:7.2f} {f['mean']:+8.2f} ± "
+                     f"{f['std']:7.2f} {m:+6.2f} ± {s:6.2f}")
+    lines.append(f"loss (3 = the paper's errors): held-out {report['loss_heldout']['default']:.2f}"
+                 f" → {report['loss_heldout']['fitted']:.2f}")
+    ident = report["identifiability"]
+    lines.append("fitted parameters (default → fitted ± Laplace std; range):")
+    for n, v in report["fitted"].items():
+        r = report["plausible_ranges"][n]
+        lines.append(f"  {n:18s} {report['default'][n]:8.4f} → {v:8.4f} ± "
+                     f"{ident['laplace_std'][n]:.2g}   [{r['lo']:g}, {r['hi']:g}]")
+    lines.append("singular values of d residuals / d unit parameters: "
+                 + ", ".join(f"{s:.3g}" for s in ident["singular_values"]))
+    return "\n".join(lines)
+
+
+def add_parser(calibrate_subparsers) -> None:
+    """``jaxslide calibrate sensor --config FILE --out DIR``."""
+    p = calibrate_subparsers.add_parser(
+        "sensor", help="fit the simulated bumper sensor to the paper's published estimator",
+        description="Fit the sensor model (contact height, bypass, lag, cross-talk) so that "
+                    "the published LSTM, fed our simulated readings of the 9 x 4 calibration "
+                    "grid, recovers the applied wrench; writes DIR/sensor.json (a plant file "
+                    "for --plant), DIR/fit.json and DIR/errors.png.")
+    p.add_argument("--config", default="configs/calibrate_sensor.toml",
+                   help="fit config (default configs/calibrate_sensor.toml)")
+    p.add_argument("--out", required=True, help="output directory")
+    p.set_defaults(func=_command)
+
+
+def _command(args) -> int:
+    config = load_sensor_fit_config(args.config)
+    run(config, Path(args.out))
+    print(f"wrote {Path(args.out) / 'sensor.json'}, fit.json and errors.png")
+    return 0

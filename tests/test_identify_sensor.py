@@ -1,0 +1,154 @@
+"""jaxslide calibrate sensor (jaxslide/identify/sensor.py): the fit, its gradient, its config.
+
+The published network is needed only by the end-to-end run (skipped where the reference folder
+is absent); the fit itself is checked on a target our own model generates, where the true
+sensor parameters are known.
+"""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxslide import cli
+from jaxslide.estimation import lstm
+from jaxslide.identify import sensor as S
+from jaxslide.model.params import BumperSensor
+from jaxslide.model.plant_file import read_plant
+from jaxslide.validate import ConfigError
+
+from tests.conftest import reference_dir
+
+#: Unit-scale distance within which the fit must find the true parameters.
+RECOVERY_TOLERANCE = 0.03
+#: Relative agreement of jax.grad with central differences (float64).
+GRADIENT_RTOL = 1e-5
+FD_STEP = 1e-5
+
+TRUE = {"contact_height": 0.07, "bypass_base": 0.2, "bypass_side": 0.1,
+        "bypass_stiffening": 0.05, "bypass_moment": 0.15, "lag": 0.02, "crosstalk": 0.03}
+
+
+def _tiny_config(**kw):
+    base = dict(duration=1.0, profiles=("slow", "impulse"), stride=1, starts=1, steps=0)
+    base.update(kw)
+    return S.SensorFitConfig(**base)
+
+
+def _last_sample(windows):
+    """A known 'estimator': the newest raw sample, all six channels."""
+    return windows[..., -1, :]
+
+
+def _self_problem(config, truth):
+    """A problem whose target is our own model's output at the sensor ``truth``: its
+    minimum (zero) is at ``truth``."""
+    grid = S.grid_data(S.calibration_config(config, 0))
+    grid = S.GridData(*(x[::3] for x in grid))  # 24 of the 72 recordings: every angle
+    sensor = config.sensor.replace(**truth)
+    target = _last_sample(S.windows(S.readings(sensor, S.BumperGeometry(), grid),
+                                    config.stride))
+    scale = np.array([1.0, 1.0, 1.0, 0.1, 0.1, 0.1], np.float32)
+    return S.make_problem(config, grid, _last_sample, target=target, scale=scale)
+
+
+def test_fit_recovers_known_sensor_from_perturbed_start():
+    config = _tiny_config(steps=400, learning_rate=0.1)
+    problem = _self_problem(config, TRUE)
+    u_true = S.unit_of_theta(problem, [TRUE[n] for n in problem.names])
+    start = np.clip(u_true + np.array([0.2, -0.25, 0.25, 0.3, -0.2, 0.2, 0.3]), 0.05, 0.95)
+    (result,) = S.fit(problem, start[None], config.steps, config.learning_rate)
+    assert result.loss_history[0] > 100 * result.loss_history.min()
+    np.testing.assert_allclose(result.unit, u_true, atol=RECOVERY_TOLERANCE)
+
+
+def test_identifiability_of_the_self_target_is_full_rank():
+    config = _tiny_config()
+    problem = _self_problem(config, TRUE)
+    u_true = S.unit_of_theta(problem, [TRUE[n] for n in problem.names])
+    ident = S.identifiability(problem, u_true)
+    assert ident["residual_variance"] < 1e-8  # the truth fits exactly
+    assert len(ident["singular_values"]) == len(problem.names)
+    assert min(ident["singular_values"]) > 1e-3 * max(ident["singular_values"])
+
+
+def test_gradient_matches_central_differences():
+    with jax.enable_x64(True):
+        config = _tiny_config(profiles=("fast",), lag_substeps=1)
+        grid = S.grid_data(S.calibration_config(config, 0))
+        grid = S.GridData(*(x[::9].astype(np.float64) if x.dtype == np.float32 else x[::9]
+                            for x in grid))  # 4 recordings: the four angles' rows
+        weights = lstm.init_weights(jax.random.PRNGKey(0), input_scale=np.full(6, 30.0))
+        weights = jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float64), weights)
+        problem = S.make_problem(config, grid, lambda w: lstm.predict(weights, w),
+                                 target=np.asarray(grid.applied) / 50.0)
+        z = jnp.asarray(S.z_of_unit([0.4, 0.3, 0.6, 0.5, 0.2, 0.35, 0.7]), jnp.float64)
+        value_and_grad = jax.jit(jax.value_and_grad(lambda z: S.loss_of_z(problem, z)))
+        grad = np.asarray(value_and_grad(z)[1])
+        loss = lambda z: float(value_and_grad(z)[0])  # noqa: E731 - one compilation
+        fd = np.array([(loss(z.at[i].add(FD_STEP)) - loss(z.at[i].add(-FD_STEP)))
+                       / (2 * FD_STEP) for i in range(z.size)])
+    assert np.all(np.abs(grad) > 0)
+    np.testing.assert_allclose(grad, fd, rtol=GRADIENT_RTOL, atol=GRADIENT_RTOL * np.abs(fd).max())
+
+
+@pytest.mark.parametrize("table, words", [
+    ({"stepz": 3}, ["unknown field", "stepz"]),
+    ({"steps": -1}, ["steps", "-1", "[0, 100000]"]),
+    ({"learning_rate": 2.0}, ["learning_rate", "2.0", "1.0"]),
+    ({"duration": "long"}, ["duration", "'long'"]),
+    ({"fitted": ["lag", "shell_colour"]}, ["fitted", "shell_colour"]),
+    ({"fitted": []}, ["fitted", "non-empty"]),
+    ({"profiles": ["slow", "slow"]}, ["profiles", "repeated"]),
+    ({"bounds": {"lag": [0.0, 2.0]}}, ["bounds", "lag[1]", "2.0", "[0.0, 1.0]"]),
+    ({"bounds": {"lag": [0.03, 0.01]}}, ["bounds.lag", "lo must be below hi"]),
+    ({"bounds": {"force_noise": [0.0, 1.0]}}, ["bounds", "unknown field", "force_noise"]),
+    ({"sensor": {"lag": 0.2}}, ["sensor.lag", "0.2", "fit range", "[0.002, 0.05]"]),
+    ({"sensor": {"lag": -1.0}}, ["sensor.lag", "-1.0", "allowed range"]),
+    ({"tflite": 3}, ["tflite", "3"]),
+])
+def test_bad_config_errors_name_field_value_and_range(table, words):
+    with pytest.raises(ConfigError) as e:
+        S.sensor_fit_config_from_dict(table)
+    for w in words:
+        assert w in str(e.value), (w, str(e.value))
+
+
+def test_documented_config_reads():
+    config = S.load_sensor_fit_config(S.REPO_ROOT / "configs" / "calibrate_sensor.toml")
+    assert config.fitted == S.DEFAULT_FITTED and config.tflite == S.DEFAULT_TFLITE
+    assert config.sensor == BumperSensor()
+
+
+def test_missing_network_is_one_clear_error(tmp_path, capsys):
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(f'tflite = "{tmp_path / "none.tflite"}"\nsteps = 0\n')
+    assert cli.main(["calibrate", "sensor", "--config", str(cfg),
+                     "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert "none.tflite" in err and "does not exist" in err
+
+
+def test_tiny_command_run_writes_loadable_sensor(tmp_path):
+    path = reference_dir() / "qolo_bumper_lstm.tflite"
+    if not path.is_file():
+        pytest.skip(f"published model {path} not found (set JAXSLIDE_REFERENCE to the "
+                    "reference folder)")
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(f'tflite = "{path}"\nduration = 1.0\nprofiles = ["slow"]\nstarts = 2\n'
+                   'steps = 1\nstride = 8\n')
+    out = tmp_path / "out"
+    assert cli.main(["calibrate", "sensor", "--config", str(cfg), "--out", str(out)]) == 0
+    report = json.loads((out / "fit.json").read_text())
+    assert (out / "errors.png").stat().st_size > 0
+    plant = read_plant(out / "sensor.json")
+    for name, value in report["fitted"].items():
+        assert float(getattr(plant.sensor, name)) == pytest.approx(value)
+        lo, hi = report["plausible_ranges"][name]["lo"], report["plausible_ranges"][name]["hi"]
+        assert lo <= value <= hi
+    assert report["loss_fit"]["fitted"] <= report["loss_fit"]["default"]
+    assert set(report["errors"]) == {"fit/default", "fit/fitted", "heldout/default",
+                                     "heldout/fitted"}
+    assert len(report["identifiability"]["singular_values"]) == len(report["fitted"])
