@@ -20,8 +20,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from jaxslide import cli  # noqa: E402
-from jaxslide.identify import sensor as S  # noqa: E402
+from jaxslide import cli
+from jaxslide.identify import sensor as S
 
 
 def main() -> int:

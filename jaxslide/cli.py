@@ -8,6 +8,7 @@
     jaxslide tune --config FILE --out DIR        gain tuning (gradients or CMA-ES)
     jaxslide sensitivity --config FILE --out DIR d metric / d gain per scenario
     jaxslide render RUN --scenario K --out FILE  top-view animation of one scenario of a run
+    jaxslide calibrate sensor --config FILE --out DIR  fit the sensor to the published LSTM
 """
 
 from __future__ import annotations

@@ -18,7 +18,6 @@ from jaxslide.identify import sensor as S
 from jaxslide.model.params import BumperSensor
 from jaxslide.model.plant_file import read_plant
 from jaxslide.validate import ConfigError
-
 from tests.conftest import reference_dir
 
 #: Unit-scale distance within which the fit must find the true parameters.
@@ -32,7 +31,8 @@ TRUE = {"contact_height": 0.07, "bypass_base": 0.2, "bypass_side": 0.1,
 
 
 def _tiny_config(**kw):
-    base = dict(duration=1.0, profiles=("slow", "impulse"), stride=1, starts=1, steps=0)
+    base = {"duration": 1.0, "profiles": ("slow", "impulse"), "stride": 1, "starts": 1,
+            "steps": 0}
     base.update(kw)
     return S.SensorFitConfig(**base)
 
@@ -87,7 +87,7 @@ def test_gradient_matches_central_differences():
         z = jnp.asarray(S.z_of_unit([0.4, 0.3, 0.6, 0.5, 0.2, 0.35, 0.7]), jnp.float64)
         value_and_grad = jax.jit(jax.value_and_grad(lambda z: S.loss_of_z(problem, z)))
         grad = np.asarray(value_and_grad(z)[1])
-        loss = lambda z: float(value_and_grad(z)[0])  # noqa: E731 - one compilation
+        loss = lambda z: float(value_and_grad(z)[0])
         fd = np.array([(loss(z.at[i].add(FD_STEP)) - loss(z.at[i].add(-FD_STEP)))
                        / (2 * FD_STEP) for i in range(z.size)])
     assert np.all(np.abs(grad) > 0)

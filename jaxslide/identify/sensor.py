@@ -46,8 +46,9 @@ import json
 import math
 import os
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable, NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -58,7 +59,7 @@ from jaxslide.config.read import as_float, load
 from jaxslide.geometry import BumperGeometry, contact_wrench
 from jaxslide.model.params import BumperSensor
 from jaxslide.ranges import SENSOR
-from jaxslide.validate import (ConfigError, check_choices, check_number, check_unknown)
+from jaxslide.validate import ConfigError, check_choices, check_number, check_unknown
 
 #: The paper's Table I, RNN test: error (mean, std) per component (F_x [N], F_y [N], M_z [N·m]).
 PAPER_RNN_TEST = {"F_x": (-0.16, 9.99), "F_y": (-4.36, 14.99), "M_z": (0.10, 0.82)}
@@ -76,29 +77,29 @@ DEFAULT_TFLITE = "../shared/reference/qolo_bumper_lstm.tflite"
 #: (r_b = 0.33 m, padding 4 N/mm) and SPEC §6.
 PLAUSIBLE = {
     "contact_height": (-0.15, 0.15,
-                       "the shell is a band around the sensor: 0.9 kg of ~3 mm ABS "
+                       ("the shell is a band around the sensor: 0.9 kg of ~3 mm ABS "
                        "(1.04 g/cm³) over the half-circumference π·0.33 m = 1.04 m is "
-                       "~0.28 m tall, so its rows lie within about ±0.14 m of the sensor"),
+                       "~0.28 m tall, so its rows lie within about ±0.14 m of the sensor")),
     "bypass_base": (0.0, 0.35,
-                    "padding and the side screws carry part of the load in parallel, but "
+                    ("padding and the side screws carry part of the load in parallel, but "
                     "the sensor must see most of a frontal push (the paper's estimator "
-                    "recovers ~150 N pushes with ~10 N error)"),
+                    "recovers ~150 N pushes with ~10 N error)")),
     "bypass_side": (0.0, 0.35,
-                    "the screws sit at the sides: more bypass towards |γ| = π/2, at most "
-                    "as much again as at the front (sum of fractions < 1, ranges.SENSOR)"),
+                    ("the screws sit at the sides: more bypass towards |γ| = π/2, at most "
+                    "as much again as at the front (sum of fractions < 1, ranges.SENSOR)")),
     "bypass_stiffening": (0.0, 0.25,
-                          "the padding stiffens with force (foam: a few times its initial "
-                          "stiffness at full compression), taking up to a quarter more"),
+                          ("the padding stiffens with force (foam: a few times its initial "
+                          "stiffness at full compression), taking up to a quarter more")),
     "bypass_moment": (0.0, 0.5,
-                      "the moment about z_S is carried by the side screws' lever arm "
-                      "(~r_b) more than the force: up to half extra off-centre"),
+                      ("the moment about z_S is carried by the side screws' lever arm "
+                      "(~r_b) more than the force: up to half extra off-centre")),
     "lag": (0.002, 0.05,
-            "shell 0.9 kg on 4 N/mm padding: √(k/m) = 67 rad/s, 1/ω = 15 ms; with the "
+            ("shell 0.9 kg on 4 N/mm padding: √(k/m) = 67 rad/s, 1/ω = 15 ms; with the "
             "padding's damping the first-order delay lies between the sensor's own filter "
-            "(~2 ms at its 400+ Hz rate) and 50 ms"),
+            "(~2 ms at its 400+ Hz rate) and 50 ms")),
     "crosstalk": (0.0, 0.10,
-                  "6-axis F/T sensors state cross-talk of a few % of full scale; a shell mount "
-                  "tilted by up to 5° adds sin 5° ≈ 0.09 of the force to the other axes"),
+                  ("6-axis F/T sensors state cross-talk of a few % of full scale; a shell mount "
+                  "tilted by up to 5° adds sin 5° ≈ 0.09 of the force to the other axes")),
 }
 #: Fields fitted by default.
 DEFAULT_FITTED = tuple(PLAUSIBLE)
@@ -141,7 +142,7 @@ class SensorFitConfig:
     steps: int = 150
     learning_rate: float = 0.05
     lag_substeps: int = 4
-    sensor: BumperSensor = BumperSensor()
+    sensor: BumperSensor = dataclasses.field(default_factory=BumperSensor)
 
     def box(self) -> dict[str, tuple[float, float]]:
         """name → (lo, hi) of each fitted field."""
@@ -353,9 +354,10 @@ class Problem(NamedTuple):
 
 
 def make_problem(config: SensorFitConfig, grid: GridData, estimate: Callable, target=None,
-                 scale=RESIDUAL_SCALE, geometry: BumperGeometry = BumperGeometry()) -> Problem:
+                 scale=RESIDUAL_SCALE, geometry: BumperGeometry | None = None) -> Problem:
     """The fit of ``config``'s fields on ``grid``; ``target`` defaults to the applied wrench
     (the published network's task), ``scale`` to the paper's Table I RNN test std."""
+    geometry = BumperGeometry() if geometry is None else geometry
     box = config.box()
     names = tuple(config.fitted)
     if target is None:
@@ -564,7 +566,7 @@ def run(config: SensorFitConfig, out: Path, log=print) -> dict[str, Any]:
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    weights, net = _network(config)
+    _, net = _network(config)
     t0 = time.perf_counter()
     grid = grid_data(calibration_config(config, config.fit_seed))
     held = grid_data(calibration_config(config, config.heldout_seed))
