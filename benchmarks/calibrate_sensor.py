@@ -7,7 +7,7 @@ Experiment A with the published estimator in the loop, before and after it, on t
 Runs ``jaxslide calibrate sensor --config configs/calibrate_sensor.toml``, imports the
 published network (``jaxslide estimator import-tflite``) and runs ``jaxslide experiment
 paper-speeds --controllers sliding_ds --estimators ideal lstm`` on the default plant and
-with ``--plant DIR/sensor.json``. Skips with a message where the reference file is absent.
+with ``--plant DIR/sensor.json`` and the identified frame's weights ``DIR/estimator.npz``. Skips with a message where the reference file is absent.
 """
 
 import argparse
@@ -45,14 +45,21 @@ def main() -> int:
                  str(weights)]):
         return 1
     experiments = {}
-    for name, plant in (("default", []), ("fitted", ["--plant", str(out / "fit" / "sensor.json")])):
+    # The fitted sensor is read by the network through the identified frame: the published
+    # weights with the frame's per-channel signs (fit/estimator.npz) where it is one.
+    framed = out / "fit" / "estimator.npz"
+    fitted_weights = framed if framed.is_file() else weights
+    for name, plant, w in (("default", [], weights),
+                           ("fitted", ["--plant", str(out / "fit" / "sensor.json")],
+                            fitted_weights)):
         t1 = time.perf_counter()
         if cli.main(["experiment", "paper-speeds", "--controllers", "sliding_ds",
-                     "--estimators", "ideal", "lstm", "--estimator-weights", str(weights),
+                     "--estimators", "ideal", "lstm", "--estimator-weights", str(w),
                      "--no-plots", "--out", str(out / f"paper_speeds_{name}"), *plant]):
             return 1
         rows = json.loads((out / f"paper_speeds_{name}" / "results.json").read_text())
-        experiments[name] = {"seconds": time.perf_counter() - t1, "rows": rows}
+        experiments[name] = {"seconds": time.perf_counter() - t1, "weights": str(w.name),
+                             "rows": rows}
     fit = json.loads((out / "fit" / "fit.json").read_text())
     result = {"benchmark": "calibrate_sensor", "machine": platform.processor() or
               platform.machine(), "command": "jaxslide calibrate sensor --config "

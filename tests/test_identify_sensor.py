@@ -131,6 +131,7 @@ def test_missing_network_is_one_clear_error(tmp_path, capsys):
     assert "none.tflite" in err and "does not exist" in err
 
 
+@pytest.mark.slow  # ~60-100 s on 2 shared cores: three frames, grid, identifiability, plot
 def test_tiny_command_run_writes_loadable_sensor(tmp_path):
     path = reference_dir() / "qolo_bumper_lstm.tflite"
     if not path.is_file():
@@ -138,7 +139,8 @@ def test_tiny_command_run_writes_loadable_sensor(tmp_path):
                     "reference folder)")
     cfg = tmp_path / "c.toml"
     cfg.write_text(f'tflite = "{path}"\nduration = 1.0\nprofiles = ["slow"]\nstarts = 2\n'
-                   'steps = 1\nstride = 8\n')
+                   'steps = 1\nstride = 8\nframes = ["Rz0", "Rz180/reaction", "Rz90"]\n'
+                   'frame_fits = 2\n')
     out = tmp_path / "out"
     assert cli.main(["calibrate", "sensor", "--config", str(cfg), "--out", str(out)]) == 0
     report = json.loads((out / "fit.json").read_text())
@@ -149,6 +151,98 @@ def test_tiny_command_run_writes_loadable_sensor(tmp_path):
         lo, hi = report["plausible_ranges"][name]["lo"], report["plausible_ranges"][name]["hi"]
         assert lo <= value <= hi
     assert report["loss_fit"]["fitted"] <= report["loss_fit"]["default"]
-    assert set(report["errors"]) == {"fit/default", "fit/fitted", "heldout/default",
-                                     "heldout/fitted"}
+    assert set(report["errors"]) == {f"{split}/{w}" for split in ("fit", "heldout")
+                                     for w in ("default", "frame", "fitted")}
+    frame = report["frame"]
+    assert set(frame["score_at_default_sensor"]) == {"Rz0", "Rz180/reaction", "Rz90"}
+    assert len(frame["fitted_loss"]) == 2 and frame["chosen"] in frame["fitted_loss"]
+    assert frame["fitted_loss"][frame["chosen"]] == pytest.approx(report["loss_fit"]["fitted"])
+    assert json.loads((out / "sensor.json").read_text())["meta"]["frame"]["name"] == \
+        frame["chosen"]
+    if S.frame_signs(S.FRAMES[frame["chosen"]]) is not None:
+        folded = lstm.load_weights(out / frame["estimator_file"])
+        published = S._network(S.load_sensor_fit_config(cfg))[0]
+        win = jnp.ones((2, 6, 6)) * jnp.arange(6.0)
+        np.testing.assert_allclose(
+            lstm.predict(folded, win),
+            S.framed(lambda x: lstm.predict(published, x), S.FRAMES[frame["chosen"]])(win),
+            rtol=1e-5, atol=1e-5)
     assert len(report["identifiability"]["singular_values"]) == len(report["fitted"])
+
+
+# ---------------------------------------------------------------------------------------
+# The real sensor's frame
+
+
+def test_frames_are_the_16_distinct_proper_rotations_keeping_z_with_both_output_signs():
+    rotations = set()
+    for frame in S.FRAMES.values():
+        r = frame.rotation.astype(np.float64)
+        np.testing.assert_allclose(r @ r.T, np.eye(3), atol=0)
+        assert np.linalg.det(r) == pytest.approx(1.0)
+        assert abs(r[2, 2]) == 1.0
+        rotations.add((tuple(r.ravel()), frame.output_sign))
+    assert len(S.FRAMES) == 16 and len(rotations) == 16
+    assert np.array_equal(S.FRAMES[S.IDENTITY_FRAME].rotation, np.eye(3))
+
+
+def test_frame_matrices_by_hand():
+    # Rz(90°): the real x axis is S's -y... a vector v_S reads R v_S = (-v_y, v_x, v_z).
+    w = np.array([1.0, 2.0, 3.0, 4.0, 5.0, 6.0], np.float32)
+    np.testing.assert_array_equal(S.frame_input_matrix(S.FRAMES["Rz90"]) @ w,
+                                  [-2.0, 1.0, 3.0, -5.0, 4.0, 6.0])
+    # Ry(180°), the z flip: x and z change sign, y stays; the output (F_x, F_y, M_z) in the
+    # real axes maps back by the same signs, and /reaction negates all three.
+    np.testing.assert_array_equal(S.frame_input_matrix(S.FRAMES["Rz0·Ry180"]) @ w,
+                                  [-1.0, 2.0, -3.0, -4.0, 5.0, -6.0])
+    np.testing.assert_array_equal(S.frame_output_matrix(S.FRAMES["Rz0·Ry180/reaction"]),
+                                  np.diag([1.0, -1.0, 1.0]))
+    # Round trip: the real network that returns the real axes' applied (F_x, F_y, M_z) is
+    # read back as S's, for every frame with output sign +1.
+    for frame in S.FRAMES.values():
+        real = (S.frame_input_matrix(frame) @ w)[[0, 1, 5]]
+        np.testing.assert_allclose(S.frame_output_matrix(frame) @ real,
+                                   frame.output_sign * w[[0, 1, 5]], atol=0)
+
+
+def test_frame_weights_fold_sign_frames_exactly_and_refuse_permutations():
+    weights = lstm.init_weights(jax.random.PRNGKey(3))
+    win = jax.random.normal(jax.random.PRNGKey(4), (5, 6, 6)) * 20.0
+    for name in ("Rz180/reaction", "Rz0·Ry180", "Rz180·Ry180"):
+        folded = S.frame_weights(weights, S.FRAMES[name])
+        np.testing.assert_allclose(
+            lstm.predict(folded, win),
+            S.framed(lambda x: lstm.predict(weights, x), S.FRAMES[name])(win), rtol=1e-5,
+            atol=1e-6)
+    assert S.frame_weights(weights, S.FRAMES["Rz90"]) is None
+    assert S.frame_weights(weights, S.FRAMES["Rz270·Ry180"]) is None
+
+
+@pytest.mark.parametrize("true_frame", ["Rz90·Ry180/reaction", "Rz180"])
+def test_discrete_search_recovers_a_known_rotated_frame(true_frame):
+    # A 'real bumper' whose estimator (a random, hence not rotation-equivariant, LSTM) reads
+    # the real sensor's axes: the target is what it returns through true_frame, so the
+    # search must rank true_frame first with zero loss, and every other frame clearly worse.
+    config = _tiny_config(stride=8, profiles=("slow",))
+    grid = S.grid_data(S.calibration_config(config, 0))
+    grid = S.GridData(*(x[::2] for x in grid))
+    weights = lstm.init_weights(jax.random.PRNGKey(0), input_scale=np.full(6, 30.0),
+                                output_scale=np.full(3, 50.0))
+    net = jax.jit(lambda x: lstm.predict(weights, x))
+    reading = S.readings(config.sensor, S.BumperGeometry(), grid)
+    target = S.framed(net, S.FRAMES[true_frame])(S.windows(reading, config.stride))
+    problem = S.make_problem(config, grid, net, target=target)
+    u = S.start_units(problem, 1, 0)[0]
+    scores = S.score_frames(problem, u)
+    ranked = list(scores)
+    assert ranked[0] == true_frame
+    assert scores[true_frame] < 1e-6
+    assert scores[ranked[1]] > 1e3 * max(scores[true_frame], 1e-6)
+
+
+def test_frames_config_all_and_errors():
+    assert S.sensor_fit_config_from_dict({"frames": ["all"]}).frames == tuple(S.FRAMES)
+    with pytest.raises(ConfigError, match="frames"):
+        S.sensor_fit_config_from_dict({"frames": ["Rz45"]})
+    with pytest.raises(ConfigError, match="frame_fits"):
+        S.sensor_fit_config_from_dict({"frames": ["Rz0"], "frame_fits": 2})

@@ -32,6 +32,43 @@ The offset the runtime removes at start (``offset_scale``) is not identifiable h
 calibration recordings and the robot both remove it, and the network expects zero at rest (its
 output for a zero window is (0.15 N, 0.39 N, -0.03 N·m)); it is left at its value.
 
+The real sensor's frame (a discrete part of the fit, :data:`FRAMES`). Candidates: the 8 proper
+rotations R = Rz(k·90°)·Ry(180°)^f (the real sensor reads (R F_S, R M_S)) × the output as the
+applied wrench or its reaction (σ = ±1); each is scored at the default sensor on the fit grid
+(:func:`score_frames`), the best ``frame_fits`` are fitted continuously, the lowest loss wins.
+Evidence from the published files (the probes: a constant 6-sample window of one channel;
+the ν-SVRs' input statistics mu/sigma and their 29,976 support vectors, which are real
+training inputs, raw Fx, Fy, Mx, My, Mz):
+
+=================  ====================================================================
+probe / data       what the published network / data shows
+=================  ====================================================================
+F_y = +10…+150 N   F_y out 4.7, 20, 45, 93, 141 (≈ input, saturates at 142): pushes are
+                   +F_y in the network's axes as in S (y_real = +y_S)
+F_y = −10…−250 N   F_y out 0.0 … 1.0: no response to a pull (its head is bounded)
+F_x = ±10…±250 N   F_x out +0.4 … −13.6 … +57 (non-monotone, both signs alike): F_x alone
+                   is not how it reads a lateral force
+M_x = +0.5 N·m     F_y out 141 (−0.5: 7; −2: 141): tiny moments drive the output
+M_y = +0.5…+10     F_y 66 … 142, M_z −0.3 … −8.5;  M_y < 0: F_y ≤ 56, M_z ≈ 0
+M_z = +0.5…+10     M_z out −0.6 … −1.1;  M_z < 0: −0.3 … +0.16 (weak, sign reversed)
+F_z = ±10…±250 N   F_y out 16 … 110 for either sign: the net reads F_z as a load
+SVR mu / sigma     Fx −41 ± 60, Fy +75 ± 93 N, Mx −0.19 ± 0.44, My +0.40 ± 1.37,
+                   Mz −0.15 ± 0.90 N·m: moments ~100× smaller than our grid's lever
+                   arms and r_b f_t give (±0.05…0.10 m × 100 N, 0.33 m × f_t)
+SVR support vecs   corr(Fx, Fy) = −0.91; force direction atan2(Fx, Fy) median −27.5°,
+                   5–95 % [−44°, −2°]: the real pushes lie in one 40° sector off the y
+                   axis, not the symmetric ±70° of our grid, nor a 90° multiple
+=================  ====================================================================
+
+So the force axes agree with S up to the sign of x (y_real = +y_S for pushes); M_z reads
+reversed; no 90° rotation is supported (the pushes are along +y). The documented run ranks
+Rz180/reaction (input x, y, M_x, M_y negated, output M_z negated) 46.5 at the default sensor,
+Rz0·Ry180 57.7, Rz0 65.3 (S), and after the continuous fit 37.7, 39.1, 40.2: the frame is
+chosen but not decisively, and every candidate stays above the loss of an estimate of zero
+(30.8 on the held-out grid). No signed-permutation convention explains the network: its
+inputs were a narrower sector of directions and ~100× smaller moments than any rigid
+contact at our grid's heights gives, which is a difference of the data, not of the axes.
+
 Identifiability: the Jacobian J of the residuals with respect to the *unit-scaled* parameters
 u = (θ − lo) / (hi − lo) at the best fit (forward mode), its singular values and right
 singular vectors, and the Laplace approximation cov(u) = s² (JᵀJ)⁻¹, s² = RSS / (N − p)
@@ -126,6 +163,9 @@ class SensorFitConfig:
     steps: Adam steps per start;  learning_rate: Adam's step on z
     lag_substeps: sub-steps of the sensor lag per 400 Hz sample
     sensor: base values of every BumperSensor field (the unfitted keep them)
+    frames: candidate conventions of the real sensor against S (names of :data:`FRAMES`)
+    frame_fits: the continuous fit runs on this many of them, the best scored at the
+        default sensor first (the rest are pruned); the best fitted loss chooses the frame
     """
 
     tflite: str = DEFAULT_TFLITE
@@ -143,6 +183,8 @@ class SensorFitConfig:
     learning_rate: float = 0.05
     lag_substeps: int = 4
     sensor: BumperSensor = dataclasses.field(default_factory=BumperSensor)
+    frames: tuple[str, ...] = ("Rz0",)
+    frame_fits: int = 1
 
     def box(self) -> dict[str, tuple[float, float]]:
         """name → (lo, hi) of each fitted field."""
@@ -168,6 +210,7 @@ _RANGES = {
     "duration": (1.0, 60.0, False), "repetitions": (1, 10, True), "stride": (1, 100, True),
     "starts": (1, 64, True), "seed": (0, 2**31 - 1, True), "steps": (0, 100000, True),
     "learning_rate": (1e-5, 1.0, False), "lag_substeps": (1, 16, True),
+    "frame_fits": (1, 16, True),
 }
 
 
@@ -175,7 +218,7 @@ def sensor_fit_config_from_dict(table: dict[str, Any]) -> SensorFitConfig:
     """The checked :class:`SensorFitConfig` of a parsed TOML table (errors name the field,
     the value and the range)."""
     section = "calibrate_sensor"
-    known = set(_RANGES) | {"tflite", "fitted", "profiles", "bounds", "sensor"}
+    known = set(_RANGES) | {"tflite", "fitted", "profiles", "bounds", "sensor", "frames"}
     check_unknown(section, table, known)
     kw: dict[str, Any] = {}
     for name, (lo, hi, integer) in _RANGES.items():
@@ -186,7 +229,10 @@ def sensor_fit_config_from_dict(table: dict[str, Any]) -> SensorFitConfig:
         if not isinstance(table["tflite"], str) or not table["tflite"]:
             raise ConfigError(f"{section}.tflite: expected a file path, got {table['tflite']!r}")
         kw["tflite"] = table["tflite"]
-    for name, allowed in (("fitted", tuple(PLAUSIBLE)), ("profiles", PROFILES)):
+    if table.get("frames") == ["all"]:
+        table = {**table, "frames": list(FRAMES)}
+    for name, allowed in (("fitted", tuple(PLAUSIBLE)), ("profiles", PROFILES),
+                          ("frames", tuple(FRAMES))):
         if name in table:
             values = table[name]
             if not isinstance(values, list) or not values:
@@ -224,6 +270,9 @@ def sensor_fit_config_from_dict(table: dict[str, Any]) -> SensorFitConfig:
                                               SENSOR[name].lo, SENSOR[name].hi))
         kw["sensor"] = BumperSensor().replace(**fields)
     config = SensorFitConfig(**kw)
+    if config.frame_fits > len(config.frames):
+        raise ConfigError(f"{section}.frame_fits = {config.frame_fits}: at most the "
+                          f"{len(config.frames)} candidate frames")
     for name, (lo, hi) in config.box().items():
         default = float(getattr(config.sensor, name))
         if not lo <= default <= hi:
@@ -240,6 +289,7 @@ def load_sensor_fit_config(path) -> SensorFitConfig:
 def config_to_dict(config: SensorFitConfig) -> dict[str, Any]:
     d = {f.name: getattr(config, f.name) for f in dataclasses.fields(config) if f.name != "sensor"}
     d["fitted"], d["profiles"] = list(config.fitted), list(config.profiles)
+    d["frames"] = list(config.frames)
     d["bounds"] = {n: [lo, hi] for n, lo, hi in config.bounds}
     d["sensor"] = sensor_dict(config.sensor)
     return d
@@ -505,6 +555,124 @@ def error_stats(est: np.ndarray, applied: np.ndarray, profile: np.ndarray) -> di
 
 
 # ---------------------------------------------------------------------------------------
+# The real sensor's frame against S: a discrete search
+
+
+class Frame(NamedTuple):
+    """A candidate convention of the real sensor against S.
+
+    name: e.g. ``"Rz0"``, ``"Rz90·Ry180"``, ``"Rz180/reaction"``
+    rotation: (3, 3) R, a proper rotation: a vector v_S in S reads R v_S in the real
+        sensor's axes (forces and moments alike)
+    output_sign: +1 the network returns the applied wrench in the real axes, −1 the
+        reaction (the wrench the bumper applies to the obstacle)
+    """
+
+    name: str
+    rotation: np.ndarray
+    output_sign: float
+
+
+def _rotation(quarter_turns: int, flip: bool) -> np.ndarray:
+    """R = Rz(k · 90°) · Ry(180°)^flip, exact integers."""
+    c, s = [(1, 0), (0, 1), (-1, 0), (0, -1)][quarter_turns % 4]
+    rz = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]], np.float32)
+    return rz @ (np.diag([-1.0, 1.0, -1.0]).astype(np.float32) if flip else np.eye(3, dtype=np.float32))
+
+
+def _frames() -> dict[str, Frame]:
+    out = {}
+    for flip in (False, True):
+        for k in range(4):
+            for sign in (1.0, -1.0):
+                name = f"Rz{90 * k}" + ("·Ry180" if flip else "") + ("" if sign > 0 else "/reaction")
+                out[name] = Frame(name, _rotation(k, flip), sign)
+    return out
+
+
+#: The 16 candidates: the proper rotations that keep z_S on the real z axis up to sign
+#: (Rz by multiples of 90°, each with or without the flip of z, Ry(180°)), each with the
+#: output as the applied wrench or as its reaction. ``"Rz0"`` is SPEC §1's S itself.
+FRAMES = _frames()
+IDENTITY_FRAME = "Rz0"
+
+
+def frame_input_matrix(frame: Frame) -> np.ndarray:
+    """(6, 6) T_in: the real sensor's reading (F, M) = (R F_S, R M_S) = T_in · reading_S."""
+    t = np.zeros((6, 6), np.float32)
+    t[:3, :3] = t[3:, 3:] = frame.rotation
+    return t
+
+
+def frame_output_matrix(frame: Frame) -> np.ndarray:
+    """(3, 3) T_out: the network's (F_x, F_y, M_z) in the real axes → in S,
+    σ · ((Rᵀ)_xy block, R_zz) (R keeps the z axis, so the blocks do not mix)."""
+    r = frame.rotation
+    t = np.zeros((3, 3), np.float32)
+    t[:2, :2] = r.T[:2, :2]
+    t[2, 2] = r[2, 2]
+    return frame.output_sign * t
+
+
+def framed(estimate: Callable, frame: Frame) -> Callable:
+    """The estimator read through ``frame``: S windows (..., 6, 6) → S estimates (..., 3)."""
+    t_in = jnp.asarray(frame_input_matrix(frame))
+    t_out = jnp.asarray(frame_output_matrix(frame))
+    return lambda w: estimate(w @ t_in.T) @ t_out.T
+
+
+def frame_signs(frame: Frame) -> tuple[np.ndarray, np.ndarray] | None:
+    """(input signs (6,), output signs (3,)) where ``frame`` is a pure sign change per
+    channel (T_in, T_out diagonal); None where it permutes axes (Rz90, Rz270)."""
+    t_in, t_out = frame_input_matrix(frame), frame_output_matrix(frame)
+    if np.count_nonzero(t_in - np.diag(np.diag(t_in))) or np.count_nonzero(
+            t_out - np.diag(np.diag(t_out))):
+        return None
+    return np.diag(t_in).copy(), np.diag(t_out).copy()
+
+
+def frame_weights(weights, frame: Frame):
+    """The LSTM weights that read S windows as ``weights`` reads the real sensor's, for a
+    sign frame (:func:`frame_signs`; None otherwise): the input signs folded into the rows
+    of the LSTM's input kernels, the output signs into each head's last (linear) layer.
+    Exact: ``predict(frame_weights(w, f), x) == framed(predict(w, ·), f)(x)``. A weights
+    file carries it to ``--estimators lstm --estimator-weights``."""
+    from jaxslide.estimation.lstm import HEADS, OUTPUTS
+
+    signs = frame_signs(frame)
+    if signs is None:
+        return None
+    sign_in, sign_out = (jnp.asarray(x, jnp.float32) for x in signs)
+    params = jax.tree_util.tree_map(lambda x: x, weights.params)
+    for gate in ("ii", "if", "ig", "io"):
+        params["lstm"][gate] = {**params["lstm"][gate],
+                                "kernel": sign_in[:, None] * params["lstm"][gate]["kernel"]}
+    for k, head in enumerate(OUTPUTS):
+        last = f"{head}_{len(HEADS[head]) - 1}"
+        params[last] = {n: sign_out[k] * v for n, v in params[last].items()}
+    return dataclasses.replace(weights, params=params)
+
+
+def score_frames(problem: Problem, u, names=None) -> dict[str, float]:
+    """Loss on ``problem``'s grid at unit values u of each candidate frame (the continuous
+    fit's loss, the network read through the frame), best first."""
+    names = tuple(FRAMES) if names is None else tuple(names)
+    reading = readings(sensor_of(problem, theta_of_unit(problem, jnp.asarray(u, jnp.float32))),
+                       problem.geometry, problem.grid, problem.substeps)
+    win = jax.jit(lambda r: windows(r, problem.stride))(reading)
+
+
+    @jax.jit  # one compilation: the frame's matrices are arguments
+    def loss(t_in, t_out):
+        r = (problem.estimate(win @ t_in.T) @ t_out.T - problem.target) / problem.scale
+        return jnp.mean(jnp.sum(r ** 2, -1))
+
+    scores = {n: float(loss(jnp.asarray(frame_input_matrix(FRAMES[n])),
+                            jnp.asarray(frame_output_matrix(FRAMES[n])))) for n in names}
+    return dict(sorted(scores.items(), key=lambda kv: kv[1]))
+
+
+# ---------------------------------------------------------------------------------------
 # The command
 
 
@@ -566,39 +734,57 @@ def run(config: SensorFitConfig, out: Path, log=print) -> dict[str, Any]:
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    _, net = _network(config)
+    weights, net = _network(config)
     t0 = time.perf_counter()
     grid = grid_data(calibration_config(config, config.fit_seed))
     held = grid_data(calibration_config(config, config.heldout_seed))
-    problem = make_problem(config, grid, net)
-    held_problem = problem._replace(grid=held, target=jnp.asarray(held.applied[:, ::config.stride]))
+    plain = make_problem(config, grid, net)
     log(f"grid: {grid.angle.size} recordings × {grid.applied.shape[1]} samples (fit, seed "
         f"{config.fit_seed}), the same held out (seed {config.heldout_seed}); fitting "
-        f"{', '.join(problem.names)}")
+        f"{', '.join(plain.names)}")
 
-    starts = start_units(problem, config.starts, config.seed)
+    starts = start_units(plain, config.starts, config.seed)
+    # The discrete part: every candidate frame scored at the default sensor, the best
+    # ``frame_fits`` fitted continuously, the lowest fitted loss chosen.
+    frame_scores = score_frames(plain, starts[0], config.frames)
+    log("frames at the default sensor (loss): " + ", ".join(
+        f"{n} {v:.1f}" for n, v in frame_scores.items()))
+    frame_results = {}
+    for name in list(frame_scores)[:config.frame_fits]:
+        log(f"frame {name}:")
 
-    def progress(k, step, value):
-        if step % 25 == 0:
-            log(f"  start {k}: step {step:4d}  loss {value:.4f}")
+        def progress(k, step, value):
+            if step % 25 == 0:
+                log(f"  start {k}: step {step:4d}  loss {value:.4f}")
 
-    results = fit(problem, starts, config.steps, config.learning_rate, progress)
+        frame_results[name] = fit(plain._replace(estimate=framed(net, FRAMES[name])), starts,
+                                  config.steps, config.learning_rate, progress)
+    frame_fitted = {n: float(min(r.loss_history.min() for r in res))
+                    for n, res in frame_results.items()}
+    chosen = min(frame_fitted, key=frame_fitted.get)
+    problem = plain._replace(estimate=framed(net, FRAMES[chosen]))
+    held_problem = problem._replace(grid=held, target=jnp.asarray(held.applied[:, ::config.stride]))
+    results = frame_results[chosen]
+    log(f"frame chosen: {chosen} (fitted loss " + ", ".join(
+        f"{n} {v:.2f}" for n, v in frame_fitted.items()) + ")")
     best = min(range(len(results)), key=lambda k: results[k].loss_history.min())
     u_best = results[best].unit
     theta_best = np.asarray(theta_of_unit(problem, u_best), np.float64)
     fitted = problem.base.replace(**{n: float(theta_best[i]) for i, n in enumerate(problem.names)})
     u_default = starts[0]
-    estimate = jax.jit(lambda grid, u: estimates(problem._replace(grid=grid),
-                                                 theta_of_unit(problem, u)))
-
-    def est_on(p, u):
-        return np.asarray(estimate(p.grid, jnp.asarray(u, jnp.float32)))
+    # "default": the default sensor read in S (SPEC §1, the previous convention); "frame":
+    # the default sensor in the chosen frame; "fitted": the fitted sensor in the chosen frame.
+    estimators = {"default": plain.estimate, "frame": problem.estimate,
+                  "fitted": problem.estimate}
+    estimate = {w: jax.jit(lambda grid, u, e=e: estimates(problem._replace(grid=grid, estimate=e),
+                                                          theta_of_unit(problem, u)))
+                for w, e in estimators.items()}
 
     errors = {}
     arrays = {}
     for split, p, g in (("fit", problem, grid), ("heldout", held_problem, held)):
-        for which, u in (("default", u_default), ("fitted", u_best)):
-            est = est_on(p, u)
+        for which, u in (("default", u_default), ("frame", u_default), ("fitted", u_best)):
+            est = np.asarray(estimate[which](p.grid, jnp.asarray(u, jnp.float32)))
             arrays[(split, which)] = est
             errors[f"{split}/{which}"] = error_stats(est, g.applied[:, ::config.stride],
                                                      np.repeat(g.profile[:, None],
@@ -606,7 +792,8 @@ def run(config: SensorFitConfig, out: Path, log=print) -> dict[str, Any]:
     scale = np.asarray(problem.scale)
     held_loss = {w: float(np.mean(np.sum(((arrays[("heldout", w)] - np.asarray(held_problem.target))
                                            / scale) ** 2, -1)))
-                 for w in ("default", "fitted")}
+                 for w in ("default", "frame", "fitted")}
+    zero_loss = float(np.mean(np.sum((np.asarray(held_problem.target) / scale) ** 2, -1)))
     ident = identifiability(problem, u_best)
     seconds = time.perf_counter() - t0
 
@@ -614,7 +801,13 @@ def run(config: SensorFitConfig, out: Path, log=print) -> dict[str, Any]:
                       "fitted so that the published LSTM recovers the applied wrench from "
                       "our readings of the 9 × 4 calibration grid",
             "tflite": str(config.tflite_path().name), "fitted": list(problem.names),
-            "heldout_loss": held_loss["fitted"]}
+            "heldout_loss": held_loss["fitted"],
+            "frame": {"name": chosen, "rotation": FRAMES[chosen].rotation.tolist(),
+                      "output_sign": FRAMES[chosen].output_sign,
+                      "meaning": "the real sensor reads R · (F_S, M_S); the published "
+                                 "network's output is output_sign · R · (applied wrench in S); "
+                                 "BumperSensor has no field for it: estimator.npz carries it "
+                                 "where it is a sign per channel"}}
     write_plant(out / "sensor.json",
                 {"sensor": {n: float(getattr(fitted, n)) for n in problem.names}}, meta=meta)
     report = {
@@ -641,11 +834,26 @@ def run(config: SensorFitConfig, out: Path, log=print) -> dict[str, Any]:
         "loss_fit": {"default": float(results[0].loss_history[0]),
                      "fitted": float(results[best].loss_history.min())},
         "loss_heldout": held_loss,
+        "loss_heldout_zero_estimate": zero_loss,
+        "frame": {"chosen": chosen, "candidates": list(config.frames),
+                  "score_at_default_sensor": frame_scores, "fitted_loss": frame_fitted,
+                  "rotation": FRAMES[chosen].rotation.tolist(),
+                  "output_sign": FRAMES[chosen].output_sign,
+                  "estimator_file": None},
         "errors": errors,
         "paper_rnn_test": {a: {"mean": m, "std": s} for a, (m, s) in PAPER_RNN_TEST.items()},
         "identifiability": ident,
         "seconds": seconds,
     }
+    folded = frame_weights(weights, FRAMES[chosen])
+    if folded is not None:
+        # The frame folded into the published weights: ``--estimators lstm
+        # --estimator-weights DIR/estimator.npz`` reads our S readings as the real sensor.
+        from jaxslide.estimation.lstm import save_weights
+        save_weights(out / "estimator.npz", folded,
+                     source=f"{config.tflite_path().name} read in frame {chosen} "
+                            "(jaxslide calibrate sensor)")
+        report["frame"]["estimator_file"] = "estimator.npz"
     (out / "fit.json").write_text(json.dumps(report, indent=1) + "\n")
     # The plotted recording: a mid-row, off-centre slow push.
     pick = int(np.argmax((held.profile == 0) & (np.abs(held.angle - np.pi / 6) < 0.2)))
@@ -656,16 +864,20 @@ def run(config: SensorFitConfig, out: Path, log=print) -> dict[str, Any]:
 
 
 def format_summary(report: dict) -> str:
+    fr = report["frame"]["chosen"]
     lines = ["held-out grid: the published network's error (estimate − applied), mean ± std",
-             f"{'':8s} {'default sensor':>18s} {'fitted sensor':>18s} {'paper RNN test':>16s}"]
+             (f"{'':8s} {'default, S':>18s} {'default, ' + fr:>18s} {'fitted, ' + fr:>18s} "
+              f"{'paper RNN test':>16s}")]
     for a in AXES:
-        d = report["errors"]["heldout/default"]["pooled"][a]
-        f = report["errors"]["heldout/fitted"]["pooled"][a]
+        cells = [report["errors"][f"heldout/{w}"]["pooled"][a] for w in ("default", "frame",
+                                                                          "fitted")]
         m, s = PAPER_RNN_TEST[a]
-        lines.append(f"{a:8s} {d['mean']:+8.2f} ± {d['std']:7.2f} {f['mean']:+8.2f} ± "
-                     f"{f['std']:7.2f} {m:+6.2f} ± {s:6.2f}")
-    lines.append(f"loss (3 = the paper's errors): held-out {report['loss_heldout']['default']:.2f}"
-                 f" → {report['loss_heldout']['fitted']:.2f}")
+        lines.append(f"{a:8s} " + " ".join(f"{c['mean']:+8.2f} ± {c['std']:7.2f}" for c in cells)
+                     + f" {m:+6.2f} ± {s:6.2f}")
+    lh = report["loss_heldout"]
+    lines.append(f"loss (3 = the paper's errors; {report['loss_heldout_zero_estimate']:.2f} = "
+                 f"an estimate of zero): held-out {lh['default']:.2f} (S) → {lh['frame']:.2f} "
+                 f"({fr}) → {lh['fitted']:.2f} (fitted)")
     ident = report["identifiability"]
     lines.append("fitted parameters (default → fitted ± Laplace std; range):")
     for n, v in report["fitted"].items():
