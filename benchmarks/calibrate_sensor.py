@@ -4,7 +4,9 @@ Experiment A with the published estimator in the loop, before and after it, on t
     JAXSLIDE_REFERENCE=../shared/reference python benchmarks/calibrate_sensor.py \
         [--out results/calibrate_sensor] [--json benchmarks/results/calibrate_sensor_cpu.json]
 
-Runs ``jaxslide calibrate sensor --config configs/calibrate_sensor.toml``, imports the
+Runs ``jaxslide calibrate sensor --config configs/calibrate_sensor.toml`` (the full 9 × 4
+grid) and ``--config configs/calibrate_sensor_svr.toml`` (the grid matched to the published
+SVRs' support vectors), imports the
 published network (``jaxslide estimator import-tflite``) and runs ``jaxslide experiment
 paper-speeds --controllers sliding_ds --estimators ideal lstm`` on the default plant and
 with ``--plant DIR/sensor.json`` and the identified frame's weights ``DIR/estimator.npz``. Skips with a message where the reference file is absent.
@@ -30,6 +32,8 @@ def main() -> int:
     parser.add_argument("--json", default=str(ROOT / "benchmarks" / "results"
                                               / "calibrate_sensor_cpu.json"))
     parser.add_argument("--config", default=str(ROOT / "configs" / "calibrate_sensor.toml"))
+    parser.add_argument("--sector-config",
+                        default=str(ROOT / "configs" / "calibrate_sensor_svr.toml"))
     args = parser.parse_args()
     config = S.load_sensor_fit_config(args.config)
     if not config.tflite_path().is_file():
@@ -40,6 +44,11 @@ def main() -> int:
     if cli.main(["calibrate", "sensor", "--config", args.config, "--out", str(out / "fit")]):
         return 1
     fit_seconds = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    if cli.main(["calibrate", "sensor", "--config", args.sector_config, "--out",
+                 str(out / "fit_svr")]):
+        return 1
+    sector_seconds = time.perf_counter() - t0
     weights = out / "published_lstm.npz"
     if cli.main(["estimator", "import-tflite", str(config.tflite_path()), "--out",
                  str(weights)]):
@@ -64,7 +73,10 @@ def main() -> int:
     result = {"benchmark": "calibrate_sensor", "machine": platform.processor() or
               platform.machine(), "command": "jaxslide calibrate sensor --config "
               "configs/calibrate_sensor.toml --out DIR", "fit_seconds": fit_seconds,
-              "fit": fit, "paper_speeds": experiments}
+              "fit": fit, "sector_command": "jaxslide calibrate sensor --config "
+              "configs/calibrate_sensor_svr.toml --out DIR", "sector_fit_seconds": sector_seconds,
+              "sector_fit": json.loads((out / "fit_svr" / "fit.json").read_text()),
+              "paper_speeds": experiments}
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
     Path(args.json).write_text(json.dumps(result, indent=1) + "\n")
     print(f"wrote {args.json}")

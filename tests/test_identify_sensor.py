@@ -155,7 +155,11 @@ def test_tiny_command_run_writes_loadable_sensor(tmp_path):
                                      for w in ("default", "frame", "fitted")}
     frame = report["frame"]
     assert set(frame["score_at_default_sensor"]) == {"Rz0", "Rz180/reaction", "Rz90"}
-    assert len(frame["fitted_loss"]) == 2 and frame["chosen"] in frame["fitted_loss"]
+    assert "Rz0" in frame["fitted_loss"] and len(frame["fitted_loss"]) in (2, 3)
+    assert set(frame["heldout_loss"]) == set(frame["fitted_loss"])
+    assert (frame["chosen"], frame["reason"]) == S.select_frame(
+        frame["heldout_loss"], frame["zero_estimate_loss"], frame["rule"]["margin"])
+    assert frame["zero_estimate_loss"] == pytest.approx(report["loss_heldout_zero_estimate"])
     assert frame["fitted_loss"][frame["chosen"]] == pytest.approx(report["loss_fit"]["fitted"])
     assert json.loads((out / "sensor.json").read_text())["meta"]["frame"]["name"] == \
         frame["chosen"]
@@ -246,3 +250,95 @@ def test_frames_config_all_and_errors():
         S.sensor_fit_config_from_dict({"frames": ["Rz45"]})
     with pytest.raises(ConfigError, match="frame_fits"):
         S.sensor_fit_config_from_dict({"frames": ["Rz0"], "frame_fits": 2})
+
+
+# ---------------------------------------------------------------------------------------
+# The selection rule and the sector-matched grid
+
+
+@pytest.mark.parametrize("heldout, kept", [
+    # The documented full-grid case: Rz180/reaction beats S by far more than the margin, but
+    # only by silencing the network: it stays above the zero estimate's 30.8.
+    ({"Rz0": 65.0, "Rz180/reaction": 37.7, "Rz0·Ry180": 39.1}, "Rz0"),
+    # Below the zero estimate by a hair (an output scaled towards zero): still nothing.
+    ({"Rz0": 65.0, "Rz180/reaction": 30.0}, "Rz0"),
+    # Below the zero estimate by the margin, but not below S by it.
+    ({"Rz0": 12.0, "Rz90": 10.0}, "Rz0"),
+    ({"Rz0": 65.0, "Rz90": 12.0, "Rz180": 20.0}, "Rz90"),
+    ({"Rz0": 5.0}, "Rz0"),
+])
+def test_selection_rule_keeps_S_unless_a_frame_explains(heldout, kept):
+    chosen, reason = S.select_frame(heldout, zero_loss=30.8, margin=3.0)
+    assert chosen == kept
+    assert chosen in reason
+    if kept == "Rz0" and len(heldout) > 1:
+        assert "kept" in reason and "does not beat" in reason
+
+
+def test_selection_rule_on_a_silencing_frame_of_a_real_estimator():
+    # An estimator that overshoots in S (6 × the newest reading's forces) and a candidate that
+    # reads it 'through a frame' which silences it (× 0.01): the candidate beats S by far, and
+    # the zero estimate by 2 %, so the rule must keep S.
+    config = _tiny_config(stride=8, profiles=("slow",))
+    grid = S.grid_data(S.calibration_config(config, 1))
+    pick = jnp.asarray([0, 1, 5])
+    reading = S.windows(S.readings(config.sensor, S.BumperGeometry(), grid), config.stride)
+    target = jnp.asarray(grid.applied[:, ::config.stride])
+
+    def loss(est):
+        return float(jnp.mean(jnp.sum(((est - target) / S.RESIDUAL_SCALE) ** 2, -1)))
+
+    newest = reading[..., -1, :][..., pick]
+    zero = loss(jnp.zeros_like(target))
+    heldout = {"Rz0": loss(6.0 * newest), "Rz180/reaction": loss(0.01 * newest)}
+    assert heldout["Rz180/reaction"] < zero < heldout["Rz0"] - 3.0
+    assert S.select_frame(heldout, zero)[0] == "Rz0"
+
+
+@pytest.mark.parametrize("true_frame", ["Rz90·Ry180/reaction", "Rz180"])
+def test_selection_rule_adopts_a_frame_that_truly_explains(true_frame):
+    # The rotated synthetic network: held-out losses (another seed) at the true sensor; the
+    # true frame explains the target exactly and must be adopted over S.
+    config = _tiny_config(stride=8, profiles=("slow",))
+    held = S.grid_data(S.calibration_config(config, 1))
+    weights = lstm.init_weights(jax.random.PRNGKey(0), input_scale=np.full(6, 30.0),
+                                output_scale=np.full(3, 50.0))
+    net = jax.jit(lambda x: lstm.predict(weights, x))
+    reading = S.readings(config.sensor, S.BumperGeometry(), held)
+    target = S.framed(net, S.FRAMES[true_frame])(S.windows(reading, config.stride))
+    problem = S.make_problem(config, held, net, target=target)
+    scores = S.score_frames(problem, S.start_units(problem, 1, 0)[0],
+                            ["Rz0", true_frame, "Rz270"])
+    zero = float(jnp.mean(jnp.sum((target / S.RESIDUAL_SCALE) ** 2, -1)))
+    chosen, reason = S.select_frame(scores, zero)
+    assert chosen == true_frame, (scores, zero, reason)
+
+
+def test_grid_config_choices():
+    assert S.sensor_fit_config_from_dict({"grid": "svr"}).grid == "svr"
+    with pytest.raises(ConfigError, match="grid"):
+        S.sensor_fit_config_from_dict({"grid": "sector"})
+    with pytest.raises(ConfigError, match="frame_margin"):
+        S.sensor_fit_config_from_dict({"frame_margin": -1.0})
+    assert S.sector_grid_settings(S.SensorFitConfig()) is None
+
+
+def test_svr_sector_from_the_published_support_vectors():
+    prefix = reference_dir() / "qolo_bumper_svr"
+    if not (reference_dir() / "qolo_bumper_svr_Fx.npz").is_file():
+        pytest.skip(f"published SVR files {prefix}_*.npz not found (set JAXSLIDE_REFERENCE to "
+                    "the reference folder)")
+    sector = S.svr_sector(prefix)
+    lo, hi = sector["direction_deg"]
+    # The README's numbers: 5-95 % of the force direction about -45 ... -2 deg.
+    assert -50 < lo < -40 and -5 < hi < 0
+    assert -0.01 < sector["height"][0] < 0 < sector["height"][1] < 0.02
+    assert 0 < sector["tangential_ratio"] < 0.1
+    config = S.SensorFitConfig(grid="svr", svr=str(prefix), sector_angles=3, sector_heights=2,
+                               duration=1.0, profiles=("slow",))
+    settings = S.sector_grid_settings(config)
+    grid = S.grid_data(S.calibration_config(config, 0, settings), settings["angles"])
+    assert grid.angle.size == 6
+    direction = np.degrees(np.arctan2(grid.applied[..., 0], grid.applied[..., 1]))
+    pushed = np.abs(grid.applied[..., 1]) > 20
+    assert np.all((direction[pushed] > lo - 5) & (direction[pushed] < hi + 5))

@@ -106,6 +106,10 @@ RESIDUAL_SCALE = np.array([9.99, 14.99, 0.82], np.float32)
 #: Repository root (the default tflite path is relative to it).
 REPO_ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_TFLITE = "../shared/reference/qolo_bumper_lstm.tflite"
+DEFAULT_SVR = "../shared/reference/qolo_bumper_svr"
+#: Selection margin on the held-out loss [loss units]: 3 is the loss of the paper's own
+#: Table I errors, so a frame must explain at least one "paper's error" more than S does.
+FRAME_MARGIN = 3.0
 
 #: Physically plausible range of each fitted sensor field, (lo, hi, reason). Sources: the
 #: paper (§ "Non-linear compliance compensation": a 900 g ABS shell on a Botasys Rokubi 2.0 at
@@ -165,7 +169,14 @@ class SensorFitConfig:
     sensor: base values of every BumperSensor field (the unfitted keep them)
     frames: candidate conventions of the real sensor against S (names of :data:`FRAMES`)
     frame_fits: the continuous fit runs on this many of them, the best scored at the
-        default sensor first (the rest are pruned); the best fitted loss chooses the frame
+        default sensor first (the rest are pruned), and always on S (``"Rz0"``)
+    frame_margin: the selection rule (:func:`select_frame`): S is kept unless a candidate's
+        fitted held-out loss is below S's AND the zero-estimate loss by more than this
+    grid: ``"full"`` the 9 × 4 grid of :mod:`jaxslide.estimation.calibration`; ``"svr"`` the
+        sector-matched grid (:func:`svr_sector`): contact angles, row heights and tangential
+        ratio from the published SVRs' support vectors (the real training inputs)
+    svr: the SVR files' prefix (``PREFIX_{Fx,Fy,Tz}.npz``, relative: to the repository root)
+    sector_angles, sector_heights: angles and rows of the sector-matched grid
     """
 
     tflite: str = DEFAULT_TFLITE
@@ -185,6 +196,11 @@ class SensorFitConfig:
     sensor: BumperSensor = dataclasses.field(default_factory=BumperSensor)
     frames: tuple[str, ...] = ("Rz0",)
     frame_fits: int = 1
+    frame_margin: float = FRAME_MARGIN
+    grid: str = "full"
+    svr: str = DEFAULT_SVR
+    sector_angles: int = 5
+    sector_heights: int = 3
 
     def box(self) -> dict[str, tuple[float, float]]:
         """name → (lo, hi) of each fitted field."""
@@ -204,13 +220,22 @@ class SensorFitConfig:
         p = Path(self.tflite)
         return p if p.is_absolute() else REPO_ROOT / p
 
+    def svr_prefix(self) -> Path:
+        """The SVR files' prefix, resolved as :meth:`tflite_path`."""
+        env = os.environ.get("JAXSLIDE_REFERENCE")
+        if self.svr == DEFAULT_SVR and env:
+            return Path(env) / Path(DEFAULT_SVR).name
+        p = Path(self.svr)
+        return p if p.is_absolute() else REPO_ROOT / p
+
 
 _RANGES = {
     "fit_seed": (0, 2**31 - 1, True), "heldout_seed": (0, 2**31 - 1, True),
     "duration": (1.0, 60.0, False), "repetitions": (1, 10, True), "stride": (1, 100, True),
     "starts": (1, 64, True), "seed": (0, 2**31 - 1, True), "steps": (0, 100000, True),
     "learning_rate": (1e-5, 1.0, False), "lag_substeps": (1, 16, True),
-    "frame_fits": (1, 16, True),
+    "frame_fits": (1, 16, True), "frame_margin": (0.0, 1e6, False),
+    "sector_angles": (2, 32, True), "sector_heights": (1, 16, True),
 }
 
 
@@ -218,7 +243,8 @@ def sensor_fit_config_from_dict(table: dict[str, Any]) -> SensorFitConfig:
     """The checked :class:`SensorFitConfig` of a parsed TOML table (errors name the field,
     the value and the range)."""
     section = "calibrate_sensor"
-    known = set(_RANGES) | {"tflite", "fitted", "profiles", "bounds", "sensor", "frames"}
+    known = set(_RANGES) | {"tflite", "fitted", "profiles", "bounds", "sensor", "frames",
+                            "grid", "svr"}
     check_unknown(section, table, known)
     kw: dict[str, Any] = {}
     for name, (lo, hi, integer) in _RANGES.items():
@@ -229,6 +255,13 @@ def sensor_fit_config_from_dict(table: dict[str, Any]) -> SensorFitConfig:
         if not isinstance(table["tflite"], str) or not table["tflite"]:
             raise ConfigError(f"{section}.tflite: expected a file path, got {table['tflite']!r}")
         kw["tflite"] = table["tflite"]
+    if "svr" in table:
+        if not isinstance(table["svr"], str) or not table["svr"]:
+            raise ConfigError(f"{section}.svr: expected a file prefix, got {table['svr']!r}")
+        kw["svr"] = table["svr"]
+    if "grid" in table:
+        check_choices(section, "grid", [table["grid"]], GRIDS)
+        kw["grid"] = table["grid"]
     if table.get("frames") == ["all"]:
         table = {**table, "frames": list(FRAMES)}
     for name, allowed in (("fitted", tuple(PLAUSIBLE)), ("profiles", PROFILES),
@@ -303,6 +336,59 @@ def sensor_dict(sensor: BumperSensor) -> dict[str, float]:
 # The calibration grid as arrays, and the reading model
 
 
+#: The calibration grids the fit can use (:attr:`SensorFitConfig.grid`).
+GRIDS = ("full", "svr")
+#: The support vectors entering the sector: |(F_x, F_y)| above this [N] (a direction and a
+#: lever arm of smaller forces are noise); the sector's quantiles.
+SECTOR_MIN_FORCE = 20.0
+SECTOR_QUANTILES = (0.05, 0.95)
+
+
+def svr_sector(prefix, radius: float = 0.33, min_force: float = SECTOR_MIN_FORCE,
+               quantiles=SECTOR_QUANTILES) -> dict[str, Any]:
+    """The range of the real training inputs, from the published ν-SVRs' support vectors
+    (``PREFIX_{Fx,Fy,Tz}.npz``: ``sv`` standardised by ``mu``, ``sigma``; inputs raw F_x,
+    F_y, M_x, M_y, M_z), pooled, those with |(F_x, F_y)| > ``min_force``:
+
+    direction: quantiles of atan2(F_x, F_y) [rad] (γ of a frictionless push, SPEC §2);
+    height: quantiles of the lever arm h of (M_x, M_y) = h (F_y, −F_x) (our reading's
+    lever-arm moments, :func:`jaxslide.model.planar.sensor_output`), least squares per
+    vector, h = (M_x F_y − M_y F_x) / |F|² [m];
+    tangential_ratio: the upper quantile of |M_z| / (r_b |F|) (M_z = −r_b f_t).
+    """
+    vectors = []
+    for name in ("Fx", "Fy", "Tz"):
+        path = Path(f"{prefix}_{name}.npz")
+        if not path.is_file():
+            raise FileNotFoundError(f"the published SVR file {path} does not exist (config "
+                                    "field 'svr', or $JAXSLIDE_REFERENCE for the default)")
+        d = np.load(path)
+        vectors.append(np.asarray(d["sv"], np.float64) * d["sigma"] + d["mu"])
+    fx, fy, mx, my, mz = np.concatenate(vectors).T
+    force = np.hypot(fx, fy)
+    keep = force > min_force
+    fx, fy, mx, my, mz, force = (x[keep] for x in (fx, fy, mx, my, mz, force))
+    q = np.asarray(quantiles, float)
+    direction = np.quantile(np.arctan2(fx, fy), q)
+    height = np.quantile((mx * fy - my * fx) / force ** 2, q)
+    ratio = float(np.quantile(np.abs(mz) / (radius * force), q[-1]))
+    return {"vectors": int(keep.sum()), "min_force": min_force, "quantiles": q.tolist(),
+            "direction": direction.tolist(), "direction_deg": np.degrees(direction).tolist(),
+            "height": height.tolist(), "tangential_ratio": ratio}
+
+
+def sector_grid_settings(config: "SensorFitConfig") -> dict[str, Any] | None:
+    """None for the full grid; for ``grid = "svr"`` the sector and the grid it gives:
+    ``sector_angles`` angles evenly over the direction quantiles, ``sector_heights`` rows
+    evenly over the lever-arm quantiles, the tangential ratio's upper quantile."""
+    if config.grid == "full":
+        return None
+    sector = svr_sector(config.svr_prefix(), float(BumperGeometry().radius))
+    return {**sector,
+            "angles": np.linspace(*sector["direction"], config.sector_angles).tolist(),
+            "heights": np.linspace(*sector["height"], config.sector_heights).tolist()}
+
+
 class GridData(NamedTuple):
     """The applied side of a calibration grid (the paper's procedure, SPEC §8).
 
@@ -322,20 +408,27 @@ class GridData(NamedTuple):
     profile: np.ndarray
 
 
-def calibration_config(config: SensorFitConfig, seed: int) -> CalibrationConfig:
-    """The calibration procedure's settings of one grid (the default 9 × 4 grid)."""
+def calibration_config(config: SensorFitConfig, seed: int,
+                       sector: dict | None = None) -> CalibrationConfig:
+    """The calibration procedure's settings of one grid (the default 9 × 4 grid; with
+    ``sector`` (:func:`sector_grid_settings`) its rows and tangential ratio)."""
+    extra = {} if sector is None else {
+        "angle_count": len(sector["angles"]), "heights": tuple(sector["heights"]),
+        "tangential_ratio": sector["tangential_ratio"]}
     return CalibrationConfig(duration=config.duration, repetitions=config.repetitions,
                              profiles=config.profiles, seed=seed,
-                             lag_substeps=config.lag_substeps, sensor=config.sensor)
+                             lag_substeps=config.lag_substeps, sensor=config.sensor, **extra)
 
 
-def grid_data(cal: CalibrationConfig) -> GridData:
+def grid_data(cal: CalibrationConfig, angles=None) -> GridData:
     """The training recordings (stream 0) of ``cal``'s grid, exactly the forces and noise
-    draws :func:`jaxslide.estimation.calibration.generate_calibration` uses for them."""
+    draws :func:`jaxslide.estimation.calibration.generate_calibration` uses for them
+    (``angles``: the contact angles instead of the symmetric grid's [rad])."""
     from jaxslide.estimation import calibration as c
 
     parts = []
-    angles, heights = c.grid_angles(cal), np.asarray(cal.heights, float)
+    angles = c.grid_angles(cal) if angles is None else np.asarray(angles, float)
+    heights = np.asarray(cal.heights, float)
     for profile in cal.profiles:
         pid = PROFILES.index(profile)
         a_idx, h_idx, _ = np.meshgrid(np.arange(angles.size), np.arange(heights.size),
@@ -672,6 +765,38 @@ def score_frames(problem: Problem, u, names=None) -> dict[str, float]:
     return dict(sorted(scores.items(), key=lambda kv: kv[1]))
 
 
+def select_frame(heldout: dict[str, float], zero_loss: float, margin: float = FRAME_MARGIN,
+                 identity: str = IDENTITY_FRAME) -> tuple[str, str]:
+    """The selection rule: (kept frame, the reason in words). ``heldout``: each fitted
+    candidate's held-out loss (S = ``identity`` among them). S is kept unless a candidate's
+    loss is below S's by more than ``margin`` AND below ``zero_loss`` (the loss of
+    estimating zero) by more than ``margin``: a frame that does not beat an estimate of zero
+    explains nothing, it only silences the network (and one that beats it by a hair, e.g. an
+    output scaled towards zero, no more). Of those that pass, the lowest wins."""
+    if identity not in heldout:
+        raise ValueError(f"the rule needs S ({identity}) among the fitted frames, got "
+                         f"{list(heldout)}")
+    ref = heldout[identity]
+    passing = {n: v for n, v in heldout.items()
+               if n != identity and v < ref - margin and v < zero_loss - margin}
+    if passing:
+        best = min(passing, key=passing.get)
+        return best, (f"{best} held-out loss {passing[best]:.2f} beats S's {ref:.2f} and the "
+                      f"zero estimate's {zero_loss:.2f} by more than the margin {margin:g}")
+    others = {n: v for n, v in heldout.items() if n != identity}
+    if not others:
+        return identity, f"S ({identity}) is the only candidate fitted (held-out loss {ref:.2f})"
+    best = min(others, key=others.get)
+    why = []
+    if not others[best] < ref - margin:
+        why.append(f"S's {ref:.2f}")
+    if not others[best] < zero_loss - margin:
+        why.append(f"the zero estimate's {zero_loss:.2f}")
+    return identity, (f"S ({identity}) kept: the best other frame {best} (held-out loss "
+                      f"{others[best]:.2f}) does not beat " + " nor ".join(why)
+                      + f" by the margin {margin:g}")
+
+
 # ---------------------------------------------------------------------------------------
 # The command
 
@@ -736,37 +861,57 @@ def run(config: SensorFitConfig, out: Path, log=print) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
     weights, net = _network(config)
     t0 = time.perf_counter()
-    grid = grid_data(calibration_config(config, config.fit_seed))
-    held = grid_data(calibration_config(config, config.heldout_seed))
+    sector = sector_grid_settings(config)
+    angles = None if sector is None else sector["angles"]
+    grid = grid_data(calibration_config(config, config.fit_seed, sector), angles)
+    held = grid_data(calibration_config(config, config.heldout_seed, sector), angles)
     plain = make_problem(config, grid, net)
+    if sector is not None:
+        log(f"sector-matched grid from {sector['vectors']} SVR support vectors (|F| > "
+            f"{sector['min_force']:g} N, quantiles {sector['quantiles']}): angles "
+            f"{sector['direction_deg'][0]:.1f}…{sector['direction_deg'][1]:.1f}°, heights "
+            f"{sector['height'][0]:+.4f}…{sector['height'][1]:+.4f} m, tangential ratio "
+            f"{sector['tangential_ratio']:.3f}")
     log(f"grid: {grid.angle.size} recordings × {grid.applied.shape[1]} samples (fit, seed "
         f"{config.fit_seed}), the same held out (seed {config.heldout_seed}); fitting "
         f"{', '.join(plain.names)}")
 
     starts = start_units(plain, config.starts, config.seed)
+    held_target = jnp.asarray(held.applied[:, ::config.stride])
+    zero_loss = float(np.mean(np.sum((np.asarray(held_target) / RESIDUAL_SCALE) ** 2, -1)))
     # The discrete part: every candidate frame scored at the default sensor, the best
-    # ``frame_fits`` fitted continuously, the lowest fitted loss chosen.
+    # ``frame_fits`` (and S) fitted continuously, the rule (select_frame) on their held-out
+    # losses chooses.
     frame_scores = score_frames(plain, starts[0], config.frames)
     log("frames at the default sensor (loss): " + ", ".join(
         f"{n} {v:.1f}" for n, v in frame_scores.items()))
-    frame_results = {}
-    for name in list(frame_scores)[:config.frame_fits]:
+    to_fit = list(frame_scores)[:config.frame_fits]
+    if IDENTITY_FRAME not in to_fit:
+        to_fit.append(IDENTITY_FRAME)
+    frame_results, frame_heldout = {}, {}
+    for name in to_fit:
         log(f"frame {name}:")
 
         def progress(k, step, value):
             if step % 25 == 0:
                 log(f"  start {k}: step {step:4d}  loss {value:.4f}")
 
-        frame_results[name] = fit(plain._replace(estimate=framed(net, FRAMES[name])), starts,
-                                  config.steps, config.learning_rate, progress)
+        res = fit(plain._replace(estimate=framed(net, FRAMES[name])), starts,
+                  config.steps, config.learning_rate, progress)
+        frame_results[name] = res
+        u_name = res[min(range(len(res)), key=lambda k: res[k].loss_history.min())].unit
+        hp = plain._replace(estimate=framed(net, FRAMES[name]), grid=held, target=held_target)
+        frame_heldout[name] = float(jax.jit(lambda u, hp=hp: loss_of_unit(hp, u))(
+            jnp.asarray(u_name, jnp.float32)))
     frame_fitted = {n: float(min(r.loss_history.min() for r in res))
                     for n, res in frame_results.items()}
-    chosen = min(frame_fitted, key=frame_fitted.get)
+    chosen, reason = select_frame(frame_heldout, zero_loss, config.frame_margin)
     problem = plain._replace(estimate=framed(net, FRAMES[chosen]))
-    held_problem = problem._replace(grid=held, target=jnp.asarray(held.applied[:, ::config.stride]))
+    held_problem = problem._replace(grid=held, target=held_target)
     results = frame_results[chosen]
-    log(f"frame chosen: {chosen} (fitted loss " + ", ".join(
-        f"{n} {v:.2f}" for n, v in frame_fitted.items()) + ")")
+    log("frames fitted, held-out loss: " + ", ".join(
+        f"{n} {v:.2f}" for n, v in frame_heldout.items()) + f"; zero estimate {zero_loss:.2f}")
+    log(f"frame kept: {chosen}: {reason}")
     best = min(range(len(results)), key=lambda k: results[k].loss_history.min())
     u_best = results[best].unit
     theta_best = np.asarray(theta_of_unit(problem, u_best), np.float64)
@@ -793,7 +938,6 @@ def run(config: SensorFitConfig, out: Path, log=print) -> dict[str, Any]:
     held_loss = {w: float(np.mean(np.sum(((arrays[("heldout", w)] - np.asarray(held_problem.target))
                                            / scale) ** 2, -1)))
                  for w in ("default", "frame", "fitted")}
-    zero_loss = float(np.mean(np.sum((np.asarray(held_problem.target) / scale) ** 2, -1)))
     ident = identifiability(problem, u_best)
     seconds = time.perf_counter() - t0
 
@@ -835,8 +979,16 @@ def run(config: SensorFitConfig, out: Path, log=print) -> dict[str, Any]:
                      "fitted": float(results[best].loss_history.min())},
         "loss_heldout": held_loss,
         "loss_heldout_zero_estimate": zero_loss,
+        "grid": {"kind": config.grid, "angles": grid_angles_of(grid),
+                 "heights": sorted({float(h) for h in grid.height}), "sector": sector},
         "frame": {"chosen": chosen, "candidates": list(config.frames),
                   "score_at_default_sensor": frame_scores, "fitted_loss": frame_fitted,
+                  "heldout_loss": frame_heldout, "zero_estimate_loss": zero_loss,
+                  "rule": {"margin": config.frame_margin, "identity": IDENTITY_FRAME,
+                           "statement": "keep S unless a candidate's fitted held-out loss is "
+                                        "below S's and below the zero-estimate loss, each by "
+                                        "more than the margin; the lowest such wins"},
+                  "reason": reason,
                   "rotation": FRAMES[chosen].rotation.tolist(),
                   "output_sign": FRAMES[chosen].output_sign,
                   "estimator_file": None},
@@ -861,6 +1013,10 @@ def run(config: SensorFitConfig, out: Path, log=print) -> dict[str, Any]:
           arrays[("heldout", "fitted")], config.stride, pick)
     log(format_summary(report))
     return report
+
+
+def grid_angles_of(grid: GridData) -> list[float]:
+    return sorted({float(a) for a in grid.angle})
 
 
 def format_summary(report: dict) -> str:
