@@ -377,7 +377,7 @@ def svr_sector(prefix, radius: float = 0.33, min_force: float = SECTOR_MIN_FORCE
             "height": height.tolist(), "tangential_ratio": ratio}
 
 
-def sector_grid_settings(config: "SensorFitConfig") -> dict[str, Any] | None:
+def sector_grid_settings(config: SensorFitConfig) -> dict[str, Any] | None:
     """None for the full grid; for ``grid = "svr"`` the sector and the grid it gives:
     ``sector_angles`` angles evenly over the direction quantiles, ``sector_heights`` rows
     evenly over the lever-arm quantiles, the tangential ratio's upper quantile."""
