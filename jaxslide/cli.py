@@ -8,6 +8,7 @@
     jaxslide tune --config FILE --out DIR        gain tuning (gradients or CMA-ES)
     jaxslide sensitivity --config FILE --out DIR d metric / d gain per scenario
     jaxslide render RUN --scenario K --out FILE  top-view animation of one scenario of a run
+    jaxslide calibrate sensor --config FILE --out DIR  fit the sensor to the published LSTM
 """
 
 from __future__ import annotations
@@ -599,7 +600,9 @@ def build_parser() -> argparse.ArgumentParser:
     cal = sub.add_parser("calibrate", help="identify the plant or the bumper sensor (issue 15)")
     cal_sub = cal.add_subparsers(dest="calibrate", required=True)
     from jaxslide.identify import plant_run as identify_plant
+    from jaxslide.identify import sensor as identify_sensor
     identify_plant.add_parser(cal_sub)
+    identify_sensor.add_parser(cal_sub)
     return parser
 
 
