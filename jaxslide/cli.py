@@ -8,6 +8,7 @@
     jaxslide tune --config FILE --out DIR        gain tuning (gradients or CMA-ES)
     jaxslide sensitivity --config FILE --out DIR d metric / d gain per scenario
     jaxslide render RUN --scenario K --out FILE  top-view animation of one scenario of a run
+    jaxslide calibrate plant --config FILE --out DIR   identify the plant from Experiment A
     jaxslide calibrate sensor --config FILE --out DIR  fit the sensor to the published LSTM
 """
 
@@ -597,7 +598,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_export_parser(sub)
     _add_hil_parser(sub)
     _add_render_parser(sub)
-    cal = sub.add_parser("calibrate", help="identify the plant or the bumper sensor (issue 15)")
+    cal = sub.add_parser("calibrate", help="identify the plant or the bumper sensor from the "
+                                           "paper's measurements")
     cal_sub = cal.add_subparsers(dest="calibrate", required=True)
     from jaxslide.identify import plant_run as identify_plant
     from jaxslide.identify import sensor as identify_sensor
