@@ -162,7 +162,11 @@ def rollout(params: SimParams, scenario: Scenarios, config: SimConfig) -> SimRes
     dt_control = ctrl.time_step
     dt = dt_control / config.substeps
     n_steps = config.steps(dt_control)
-    scenario = with_pedestrian_model(params.plant.pedestrian, scenario)
+    # The plant's corrections to the generated pedestrians, where its type has them (the
+    # planar and MJX backends' PlantParams; another backend's plant type may not).
+    pedestrian = getattr(params.plant, "pedestrian", None)
+    if pedestrian is not None:
+        scenario = with_pedestrian_model(pedestrian, scenario)
     plant_state = backend.init(params.plant, scenario)
     pose0 = scenario.robot_pose
     nominal0 = planner.command(params.planner, pose0, jnp.zeros((), pose0.dtype),

@@ -15,7 +15,10 @@ state pytrees:
   control period (the rollout owns time).
 
 ``plant`` is ``SimParams.plant``, whose type the backend names (``params_type``) so that a
-mismatch is reported before tracing. A new backend is one new file that defines its
+mismatch is reported before tracing. Where that type has a ``pedestrian`` field (a
+:class:`~jaxslide.model.params.PedestrianModel`, as PlantParams does), the rollout applies it
+to the scenario before ``init`` (:func:`jaxslide.model.scenarios.with_pedestrian_model`); a
+backend's own type need not have one. A new backend is one new file that defines its
 ``Backend`` and one line in :data:`jaxslide.stages.BACKENDS`.
 """
 
