@@ -7,6 +7,7 @@ gains; ``[scenarios]``: the training distribution, ``count`` scenarios per step)
     [tune]              # TuneSettings
     [objective]         # risk = "mean" | "cvar", cvar_fraction
     [objective.weights] # ObjectiveWeights (jaxslide/tune/objective.py)
+    [tune.plants]       # optional: robust tuning over plants (TunePlants)
 
 What the settings do is described in :mod:`jaxslide.tune.tuner`, which runs the job.
 """
@@ -20,7 +21,8 @@ from typing import Any
 from jaxslide.config.read import as_float, load, sub_table
 from jaxslide.config.run import RunConfig, run_config_from_dict
 from jaxslide.control.smooth import MODES
-from jaxslide.ranges import OBJECTIVE, OBJECTIVE_WEIGHT, TUNE
+from jaxslide.model.plant_file import LOOP_TABLE, loop_values, read_plant_table
+from jaxslide.ranges import LOOP, OBJECTIVE, OBJECTIVE_WEIGHT, PLANT, TUNE, Range
 from jaxslide.tune import gains as gain_map
 from jaxslide.tune.objective import RISKS, TERMS, Objective, ObjectiveWeights, check_term_names
 from jaxslide.validate import ConfigError, check_choice, check_number, check_unknown
@@ -74,11 +76,104 @@ class TuneSettings:
     tolerance: float = 1e-3
 
 
+#: Ranges of the numbers of ``[tune.plants]``.
+PLANTS_RANGES = {"draws": Range(1, 4096, True), "spread": Range(0.0, 1.0),
+                 "seed": TUNE["seed"], "cvar_fraction": OBJECTIVE["cvar_fraction"],
+                 "latency_steps": LOOP["latency_steps"]}
+PLANTS_KEYS = ("files", "draws", "spread", "fields", "seed", "risk", "cvar_fraction",
+               "latency_steps")
+
+
+@dataclasses.dataclass(frozen=True)
+class TunePlants:
+    """The ``[tune.plants]`` table: robust tuning by domain randomisation over plants.
+
+    files: plant files (README, "Plant files"; relative to the config's folder), each applied
+        on top of the run's plant (the config's [plant] and ``--plant``)
+    tables: the files' ``plant`` tables as read and checked
+    draws: perturbed copies per file (draws × files plants in all)
+    spread: each field of ``fields`` of each copy is the file's value × (1 + spread · u),
+        u ~ U(-1, 1) (seeded by ``seed``), clipped to :data:`jaxslide.ranges.PLANT`
+    fields: ``table.field`` names of PlantParams (e.g. ``servo.speed_bandwidth``)
+    risk, cvar_fraction: how the (plants × scenarios) costs are combined, through
+        :func:`jaxslide.tune.objective.aggregate` (default: the [objective]'s)
+    latency_steps: the loop latency of every plant: the files' ``loop.latency_steps`` (which
+        must agree: the latency is static) or, given here, this value (the files' then need
+        not agree); None: the run's
+    """
+
+    files: tuple[str, ...]
+    tables: tuple[dict, ...]
+    draws: int = 1
+    spread: float = 0.0
+    fields: tuple[str, ...] = ()
+    seed: int = 0
+    risk: str = "mean"
+    cvar_fraction: float = 0.1
+    latency_steps: int | None = None
+
+    @property
+    def count(self) -> int:
+        """Plants in all: files × draws."""
+        return len(self.files) * self.draws
+
+
+def plants_from_dict(table: dict[str, Any], base: str | Path, objective: Objective) -> TunePlants:
+    """The validated ``[tune.plants]`` table; base: the folder the files are relative to;
+    objective: the [objective] whose risk and cvar_fraction are the defaults."""
+    section = "tune.plants"
+    check_unknown(section, table, PLANTS_KEYS)
+    files = table.get("files")
+    if (not isinstance(files, (list, tuple)) or not files
+            or not all(isinstance(f, str) and f for f in files)):
+        raise ConfigError(f"{section}.files: expected a non-empty list of plant files, got "
+                          f"{files!r}")
+    paths = [Path(f) if Path(f).is_absolute() else Path(base) / f for f in files]
+    tables = tuple(read_plant_table(p) for p in paths)
+    kwargs: dict[str, Any] = {"files": tuple(str(p) for p in paths), "tables": tables,
+                              "risk": objective.risk, "cvar_fraction": objective.cvar_fraction}
+    for name, r in PLANTS_RANGES.items():
+        if name in table:
+            value = table[name] if r.integer else as_float(table[name])
+            kwargs[name] = check_number(section, name, value, *r)
+    if "risk" in table:
+        kwargs["risk"] = check_choice(section, "risk", table["risk"], RISKS)
+    fields = table.get("fields", [])
+    if not isinstance(fields, (list, tuple)) or not all(isinstance(f, str) for f in fields):
+        raise ConfigError(f"{section}.fields: expected a list of 'table.field' names, got "
+                          f"{fields!r}")
+    for f in fields:
+        part, _, name = f.partition(".")
+        if part not in PLANT or name not in PLANT[part]:
+            raise ConfigError(f"{section}.fields: {f!r} is not a plant field (table.field, "
+                              f"tables {sorted(PLANT)}; e.g. 'servo.speed_bandwidth')")
+    if len(set(fields)) != len(fields):
+        raise ConfigError(f"{section}.fields: {list(fields)} names a field more than once")
+    kwargs["fields"] = tuple(fields)
+    if kwargs.get("spread", 0.0) > 0.0 and not fields:
+        raise ConfigError(f"{section}.spread = {kwargs['spread']:g} perturbs nothing: list the "
+                          f"perturbed plant fields in {section}.fields")
+    if "latency_steps" not in kwargs:
+        latencies = {str(p): loop_values(t, f"{p}: plant").get("latency_steps")
+                     for p, t in zip(paths, tables) if LOOP_TABLE in t}
+        given = {v for v in latencies.values() if v is not None}
+        if len(given) > 1 or (given and len(latencies) < len(paths)):
+            raise ConfigError(
+                f"{section}.files: the plant files' loop.latency_steps disagree ({latencies}; "
+                f"files without it keep the run's): the latency is static, the same for every "
+                f"plant; use files that agree, or set {section}.latency_steps (allowed: "
+                f"[{LOOP['latency_steps'].lo}, {LOOP['latency_steps'].hi}])")
+        if given:
+            kwargs["latency_steps"] = given.pop()
+    return TunePlants(**kwargs)
+
+
 @dataclasses.dataclass(frozen=True)
 class TuneConfig:
     run: RunConfig
     settings: TuneSettings = TuneSettings()
     objective: Objective = Objective()
+    plants: TunePlants | None = None  # [tune.plants]; None: the run's plant only
     source: dict = dataclasses.field(default_factory=dict)  # the config as read
 
 
@@ -129,15 +224,19 @@ def tune_config_from_dict(table: dict[str, Any], base: str | Path = ".") -> Tune
     table = dict(table)
     tune_table = sub_table(table, "tune", "")
     objective_table = sub_table(table, "objective", "")
+    plants_table = sub_table(tune_table, "plants", "tune") if "plants" in tune_table else None
+    tune_table.pop("plants", None)
     table.pop("tune", None)
     table.pop("objective", None)
     run = run_config_from_dict(table, base)
     if run.params.controller.kind != "sliding_ds":
         raise ConfigError(f"controller.kind = {run.params.controller.kind!r}: the tuner tunes "
                           f"the sliding_ds gains")
+    objective = objective_from_dict(objective_table)
+    plants = None if plants_table is None else plants_from_dict(plants_table, base, objective)
     return TuneConfig(run=run,
                       settings=TuneSettings(**settings_kwargs(tune_table, run.sim.planner)),
-                      objective=objective_from_dict(objective_table))
+                      objective=objective, plants=plants)
 
 
 def load_tune_config(path) -> TuneConfig:

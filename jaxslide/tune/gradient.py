@@ -15,8 +15,8 @@ import jax
 import jax.numpy as jnp
 
 from jaxslide.simulate import SimConfig, SimParams
-from jaxslide.tune.objective import (aggregate, eval_sim, make_objective, training_params,
-                                     training_sim)
+from jaxslide.tune.objective import (aggregate, effective_objective, eval_sim, make_objective,
+                                     training_params, training_sim)
 
 if TYPE_CHECKING:
     from jaxslide.config import TuneConfig
@@ -38,10 +38,12 @@ def clipped_gradient(config: TuneConfig, params: SimParams, sim: SimConfig):
     So: the per-scenario Jacobian J (N, G) of the costs in forward mode (one tangent per tuned
     gain), the scenario weights w = ∂ aggregate / ∂ costs (1/N for the mean; CVaR: the worst
     scenarios), contributions c_i = N w_i J_i, each clipped to norm ≤ the ``scenario_clip``
-    quantile of the non-zero ‖c_i‖, and their mean.
+    quantile of the non-zero ‖c_i‖, and their mean. With [tune.plants] the rows are the
+    (plants × scenarios) costs of :func:`make_objective`, N = K × scenarios, clipped alike.
     """
     objective = make_objective(config, params, sim)
     quantile = config.settings.scenario_clip
+    combine = effective_objective(config)
 
     def costs(z, scenarios):
         return objective(z, scenarios)[1][0]
@@ -50,7 +52,7 @@ def clipped_gradient(config: TuneConfig, params: SimParams, sim: SimConfig):
         basis = jnp.eye(z.shape[0], dtype=z.dtype)
         c, jac = jax.vmap(lambda v: jax.jvp(lambda z: costs(z, scenarios), (z,), (v,)),
                           out_axes=(None, 1))(basis)
-        value, weights = jax.value_and_grad(lambda c: aggregate(config.objective, c))(c)
+        value, weights = jax.value_and_grad(lambda c: aggregate(combine, c))(c)
         share = c.shape[0] * weights[:, None] * jac
         norm = jnp.linalg.norm(share, axis=1)
         active = weights > 0

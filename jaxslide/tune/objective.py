@@ -34,6 +34,15 @@ risk: the collisions that hurt).
 :func:`make_objective` is the objective as a function of the unconstrained gains z
 (:mod:`jaxslide.tune.gains`) on a batch of scenarios, in the controller mode of training
 (:func:`training_params`, ``smooth``) or of evaluation (:func:`evaluation_params`).
+
+Robust tuning (``[tune.plants]``, :class:`jaxslide.config.tune.TunePlants`): the plants —
+each plant file applied on top of the run's plant, ``draws`` perturbed copies of each —
+are stacked as a leading axis of the PlantParams leaves (:func:`plant_set`), the simulation
+is ``jax.vmap``ped over that axis (with one device ``simulate`` is a jit of a vmap over the
+scenarios, so this is a vmap of a vmap; its shard_map over several devices has a batching
+rule too), and the per-scenario costs become (plants × scenarios) rows, plant-major, which
+``aggregate`` combines with the table's risk (:func:`effective_objective`). Without the
+table every function here is exactly what it was.
 """
 
 from __future__ import annotations
@@ -42,10 +51,14 @@ import dataclasses
 import math
 from typing import TYPE_CHECKING
 
+import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jaxslide.metrics import Metrics
-from jaxslide.model.params import ISO_LOWER_LEG_TRANSIENT_LIMIT
+from jaxslide.model.params import ISO_LOWER_LEG_TRANSIENT_LIMIT, PlantParams
+from jaxslide.model.plant_file import apply_plant
+from jaxslide.ranges import PLANT
 from jaxslide.simulate import SimConfig, SimParams, simulate, start_distance
 from jaxslide.tune import gains as gain_map
 from jaxslide.ranges import OBJECTIVE
@@ -162,14 +175,71 @@ def evaluation_params(config: TuneConfig) -> SimParams:
     return config.run.params.replace(controller=ctrl.replace(mode=config.settings.eval_mode))
 
 
+def _run_sim(config: TuneConfig) -> SimConfig:
+    """The run's SimConfig, with the latency of the [tune.plants] plants where they set one."""
+    plants = getattr(config, "plants", None)
+    if plants is None or plants.latency_steps is None:
+        return config.run.sim
+    return dataclasses.replace(config.run.sim, latency_steps=plants.latency_steps)
+
+
 def training_sim(config: TuneConfig) -> SimConfig:
     """The config's SimConfig for training: rematerialised control periods, no recording."""
-    return dataclasses.replace(config.run.sim, remat=True, record=False)
+    return dataclasses.replace(_run_sim(config), remat=True, record=False)
 
 
 def eval_sim(config: TuneConfig) -> SimConfig:
     """The config's SimConfig for scoring: no remat (no gradient), no recording."""
-    return dataclasses.replace(config.run.sim, remat=False, record=False)
+    return dataclasses.replace(_run_sim(config), remat=False, record=False)
+
+
+# ---------------------------------------------------------------------------------------
+# Robust tuning: the plants of [tune.plants]
+
+
+def plant_list(config: TuneConfig, base: PlantParams) -> list[PlantParams] | None:
+    """The plants of ``config.plants`` (None without the table), file-major: for each file
+    (applied on top of ``base``), ``draws`` copies, each field of ``fields`` multiplied by
+    1 + spread · u, u ~ U(-1, 1) from ``seed``, clipped to :data:`jaxslide.ranges.PLANT`
+    (then checked as a plant file is: the sensor's bypass fractions must sum below 1)."""
+    p = getattr(config, "plants", None)
+    if p is None:
+        return None
+    rng = np.random.default_rng(p.seed)
+    fields = [f.split(".", 1) for f in p.fields]
+    plants = []
+    for path, table in zip(p.files, p.tables):
+        nominal = apply_plant(table, base, section=f"{path}: plant")
+        for draw in range(p.draws):
+            u = rng.uniform(-1.0, 1.0, len(fields))
+            values: dict = {}
+            for (part, name), ui in zip(fields, u):
+                lo, hi = PLANT[part][name][:2]
+                v = float(getattr(getattr(nominal, part), name))
+                values.setdefault(part, {})[name] = float(np.clip(v * (1.0 + p.spread * ui),
+                                                                  lo, hi))
+            plants.append(apply_plant(values, nominal,
+                                      section=f"tune.plants: {path}, draw {draw}"))
+    return plants
+
+
+def plant_set(config: TuneConfig, base: PlantParams) -> PlantParams | None:
+    """The plants of :func:`plant_list` stacked: PlantParams whose leaves have a leading
+    axis of ``files × draws`` (None without [tune.plants])."""
+    plants = plant_list(config, base)
+    if plants is None:
+        return None
+    dtype = jnp.result_type(float)
+    return jax.tree_util.tree_map(lambda *x: jnp.asarray(np.asarray(x), dtype), *plants)
+
+
+def effective_objective(config: TuneConfig) -> Objective:
+    """The Objective that combines the costs: the [objective]'s, with [tune.plants]'s risk
+    and cvar_fraction where the table is given (over plants × scenarios)."""
+    p = getattr(config, "plants", None)
+    if p is None:
+        return config.objective
+    return dataclasses.replace(config.objective, risk=p.risk, cvar_fraction=p.cvar_fraction)
 
 
 def with_gains(params: SimParams, z, names) -> SimParams:
@@ -180,12 +250,36 @@ def with_gains(params: SimParams, z, names) -> SimParams:
 
 def make_objective(config: TuneConfig, params: SimParams, sim: SimConfig):
     """f(z, scenarios) -> (objective, (per-scenario costs (N,), metrics)), jittable: the
-    config's objective of the gains z (G,) of ``tune.gains`` on ``scenarios``."""
+    config's objective of the gains z (G,) of ``tune.gains`` on ``scenarios``.
+
+    With [tune.plants] (K plants, :func:`plant_set` on ``params.plant``): costs and metrics
+    have K × N rows, plant-major (row k N + i: plant k, scenario i), and the objective is
+    :func:`effective_objective`'s aggregate of them."""
     names = config.settings.gains
+    plants = plant_set(config, params.plant)
+    if plants is not None:
+        return _plants_objective(config, params, sim, plants)
 
     def f(z, scenarios):
         m = simulate(with_gains(params, z, names), scenarios, sim).metrics
         costs = scenario_costs(config.objective, m, start_distance(params, scenarios, sim))
         return aggregate(config.objective, costs), (costs, m)
+
+    return f
+
+
+def _plants_objective(config: TuneConfig, params: SimParams, sim: SimConfig, plants):
+    names = config.settings.gains
+    objective = effective_objective(config)
+    count = jax.tree_util.tree_leaves(plants)[0].shape[0]
+
+    def f(z, scenarios):
+        p = with_gains(params, z, names)
+        m = jax.vmap(lambda plant: simulate(p.replace(plant=plant), scenarios, sim).metrics)(
+            plants)
+        m = jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]), m)
+        distance = jnp.tile(start_distance(params, scenarios, sim), count)
+        costs = scenario_costs(config.objective, m, distance)
+        return aggregate(objective, costs), (costs, m)
 
     return f

@@ -42,19 +42,40 @@ def condition_rows(metrics, costs, scenarios, condition: str) -> list[dict]:
     return grouping.group_rows(by, columns)
 
 
+def _repeat(scenarios, count: int):
+    """``scenarios`` (N leading) repeated ``count`` times along N (the plant-major rows of a
+    [tune.plants] objective)."""
+    if count == 1:
+        return scenarios
+    return jax.tree_util.tree_map(lambda x: np.concatenate([np.asarray(x)] * count), scenarios)
+
+
 def evaluate_gains(config: TuneConfig, z, scenarios, evaluate=None) -> dict:
     """Objective, its terms and the metrics of gains z on ``scenarios``, overall, per speed
-    and per pedestrian type. evaluate: the jitted evaluation-mode objective (made if None)."""
+    and per pedestrian type (with [tune.plants]: over all plants × scenarios, plus the mean
+    cost per plant, ``per_plant``). evaluate: the jitted evaluation-mode objective (made if
+    None)."""
     params = evaluation_params(config)
     evaluate = evaluate or jax.jit(make_objective(config, params, eval_sim(config)))
     value, (costs, m) = evaluate(jnp.asarray(z), scenarios)
-    terms = objective_terms(m, start_distance(params, scenarios, eval_sim(config)))
+    n = scenarios.nominal_speed.shape[0]
+    plants = costs.shape[0] // n
+    distance = start_distance(params, scenarios, eval_sim(config))
+    terms = objective_terms(m, jnp.tile(distance, plants) if plants > 1 else distance)
+    rows = _repeat(scenarios, plants)
+    extra = {}
+    if getattr(config, "plants", None) is not None:
+        per_plant = np.asarray(costs).reshape(plants, n).mean(axis=1)
+        p = config.plants
+        extra["per_plant"] = [{"file": p.files[k // p.draws], "draw": k % p.draws,
+                               "objective": float(v)} for k, v in enumerate(per_plant)]
     return {
         "objective": float(value),
         "terms": {k: float(jnp.mean(v)) for k, v in terms.items()},
         "metrics": {k: float(np.asarray(getattr(m, k)).astype(float).mean()) for k in METRIC_NAMES},
-        "per_speed": condition_rows(m, costs, scenarios, "speed"),
-        "per_pedestrian": condition_rows(m, costs, scenarios, "pedestrian"),
+        "per_speed": condition_rows(m, costs, rows, "speed"),
+        "per_pedestrian": condition_rows(m, costs, rows, "pedestrian"),
+        **extra,
     }
 
 

@@ -8,6 +8,11 @@ distribution; ``count`` scenarios per step), ``[simulation]``, ``[controller]`` 
     [tune]              # TuneSettings: method, gains, steps, learning_rate, ...
     [objective]         # risk = "mean" | "cvar", cvar_fraction
     [objective.weights] # ObjectiveWeights (jaxslide/tune/objective.py)
+    [tune.plants]       # optional: robust tuning over plants (jaxslide.config.tune.TunePlants)
+
+With ``[tune.plants]`` the training objective, its gradient, the screen and the held-out
+evaluation are all over the same plants × scenarios (:mod:`jaxslide.tune.objective`), and
+``report.json`` has a ``plants`` entry and the held-out objective per plant.
 
 Each optimiser step draws a fresh minibatch from the seeded generator (seed derived from
 (tune.seed, step); :mod:`jaxslide.tune.streams`) and hands it to the optimiser named by
@@ -234,6 +239,12 @@ def tune(config: TuneConfig, out, resume: bool = False, progress: bool = True,
               "gains_before": gains_before, "gains_after": gains_after,
               "before": before, "after": after,
               "seconds": curves[-1]["seconds"], "device": jax.devices()[0].device_kind}
+    if config.plants is not None:
+        p = config.plants
+        report["plants"] = {"files": list(p.files), "draws": p.draws, "spread": p.spread,
+                            "fields": list(p.fields), "seed": p.seed, "risk": p.risk,
+                            "cvar_fraction": p.cvar_fraction,
+                            "latency_steps": p.latency_steps, "count": p.count}
     sliding_after = {k: v for k, v in gains_after.items() if not gain_map.is_planner_name(k)}
     (out / "gains.json").write_text(json.dumps(sliding_after, indent=2) + "\n")
     if any(gain_map.is_planner_name(n) for n in names):
