@@ -220,3 +220,5 @@ def test_tune_run_over_plants_reports_them(tmp_path):
     assert abs(np.mean([r["objective"] for r in per_plant])
                - report["after"]["objective"]) < 1e-4 * abs(report["after"]["objective"])
     assert sum(r["count"] for r in report["after"]["per_speed"]) == 2 * 4
+    # Rollouts count every scenario on every plant: a screen of 1 + 2 gain sets, 2 steps.
+    assert report["rollouts"] == (3 + 2) * 4 * 2

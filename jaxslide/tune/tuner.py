@@ -158,12 +158,14 @@ def tune(config: TuneConfig, out, resume: bool = False, progress: bool = True,
     objective = make_objective(config, training_params(config), training_sim(config))
     population_value = jax.jit(jax.vmap(lambda z, sc: objective(z, sc)[0], (0, None)))
     optimizer = make_optimizer(config, population_value)
-    per_step = config.run.scenarios.count * optimizer.candidates
+    # A rollout is one scenario on one plant ([tune.plants]: every scenario on each plant).
+    plants = 1 if config.plants is None else config.plants.count
+    per_step = config.run.scenarios.count * optimizer.candidates * plants
     checkpoint = out / "checkpoint.npz"
     z_config, screened = z0, None
     if s.screen and not (resume and checkpoint.is_file()):
         z0, candidates, values = screen_start(config, z0, population_value)
-        screened = {"rollouts": len(values) * config.run.scenarios.count,
+        screened = {"rollouts": len(values) * config.run.scenarios.count * plants,
                     "start_value": float(values[0]), "best_value": float(values.min()),
                     "gains": gain_map.tuned_values(z0, base, names)}
 
