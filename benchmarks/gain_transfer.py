@@ -60,6 +60,7 @@ PLANT_FILES = {"settle": RESULTS / "calibrate_plant_cpu" / "plant_settle.json",
                "return": RESULTS / "calibrate_plant_cpu" / "plant_return.json"}
 HAND_GAINS = RESULTS / "tune_gpu_h100" / "gains.json"
 SETTLE_GAINS = RESULTS / "gain_transfer_cpu" / "tune_settle" / "gains.json"
+ROBUST_GAINS = RESULTS / "tune_robust_cpu" / "gains.json"
 #: The held-out plants' and scenarios' own stream (not the tuner's held-out stream 2^31 - 1).
 SCENARIO_STREAM = 2**31 - 17
 #: The noise the real controller sees: the paper's Table I RNN test std of the estimate
@@ -83,9 +84,10 @@ def read_gains(path) -> dict:
     return {k: float(v) for k, v in table.items()}
 
 
-def gain_sets(hand_gains, settle_gains, references: bool = True) -> dict[str, dict]:
-    """{name: {"kind": controller kind, "gains": {name: value}}}; a missing settle file is
-    left out (with a line)."""
+def gain_sets(hand_gains, settle_gains, references: bool = True,
+              robust_gains=None) -> dict[str, dict]:
+    """{name: {"kind": controller kind, "gains": {name: value}}}; a missing settle or robust
+    file is left out (with a line)."""
     paper = dataclasses.asdict(SlidingDSGains())
     sets = {"paper": {"kind": "sliding_ds", "gains": paper},
             "tuned hand-set": {"kind": "sliding_ds", "gains": {**paper, **read_gains(hand_gains)}}}
@@ -94,6 +96,11 @@ def gain_sets(hand_gains, settle_gains, references: bool = True) -> dict[str, di
                                 "gains": {**paper, **read_gains(settle_gains)}}
     elif settle_gains:
         print(f"no {settle_gains}: the settle-tuned gains are left out")
+    if robust_gains and Path(robust_gains).is_file():
+        sets["tuned robust"] = {"kind": "sliding_ds",
+                                "gains": {**paper, **read_gains(robust_gains)}}
+    elif robust_gains:
+        print(f"no {robust_gains}: the robust-tuned gains are left out")
     if references:
         sets["freeze"] = {"kind": "freeze", "gains": paper}
         sets["none"] = {"kind": "none", "gains": paper}
@@ -237,6 +244,8 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=15, help="seed of the draws and scenarios")
     ap.add_argument("--hand-gains", default=str(HAND_GAINS))
     ap.add_argument("--settle-gains", default=str(SETTLE_GAINS))
+    ap.add_argument("--robust-gains", default=str(ROBUST_GAINS),
+                    help="gains tuned over plants ([tune.plants], configs/tune_robust.toml)")
     ap.add_argument("--no-references", action="store_true", help="no freeze/none rows")
     ap.add_argument("--json", help="write the report here")
     args = ap.parse_args(argv)
@@ -249,7 +258,8 @@ def main(argv=None) -> int:
     settings = dataclasses.replace(config.settings, seed=args.seed)
     scenarios = scenario_stream(dataclasses.replace(config, settings=settings),
                                 SCENARIO_STREAM, args.count)
-    sets = gain_sets(args.hand_gains, args.settle_gains, not args.no_references)
+    sets = gain_sets(args.hand_gains, args.settle_gains, not args.no_references,
+                     args.robust_gains)
     variants = plant_variants(config, args.spread, args.draws, args.seed)
     evaluator = make_evaluator(config)
 
