@@ -303,8 +303,8 @@ class _MujocoPlant:
         from jaxslide.model.mujoco_c import MujocoPlant
 
         self.scenario = scenario.scenarios()
-        one = with_pedestrian_model(params.plant.pedestrian,
-                                    jax.tree_util.tree_map(lambda x: x[0], self.scenario))
+        # As generated: MujocoPlant applies the plant's pedestrian table itself.
+        one = jax.tree_util.tree_map(lambda x: x[0], self.scenario)
         self.substeps = config.substeps
         self.engine = MujocoPlant(params.plant, one, params.controller.time_step / config.substeps)
         self.engine.data.qvel[:3] = 0.0

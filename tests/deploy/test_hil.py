@@ -182,3 +182,26 @@ def test_hil_on_mujoco_runs_contacts_and_agrees_with_mjx(tmp_path):
     assert ramp <= diff["onset_time"] <= ramp + MUJOCO_ONSET_SLACK, diff
     log = read_log(tmp_path / "runtime.jsonl")
     assert log.skipped == 0 and not [e for e in log.events if e["event"] == "fault"]
+
+
+@pytest.mark.parametrize("plant", ["planar", "mujoco"])
+def test_both_hil_plants_apply_the_pedestrian_table_once(plant):
+    """A plant file's pedestrian factors reach the HIL plant's scenario once (the rollout,
+    the planar HIL plant and MujocoPlant each apply them to the generated scenario)."""
+    import dataclasses
+
+    import jax
+
+    from jaxslide.hil import _make_plant, sim_params
+    from jaxslide.model.plant_file import apply_plant
+    from jaxslide.simulate import SimConfig
+    from jaxslide_runtime.bundle import paper_bundle
+
+    params, _ = sim_params(paper_bundle())
+    params = params.replace(plant=apply_plant({"pedestrian": {"stance_stiffness": 2.0}}))
+    scenario = HilScenario(speed=1.0, horizon=1.0)
+    generated = jax.tree_util.tree_map(lambda x: x[0], scenario.scenarios())
+    made = _make_plant(plant, params, scenario, dataclasses.replace(SimConfig(), horizon=1.0))
+    seen = made.engine.scenario if plant == "mujoco" else made._look.args[1]
+    np.testing.assert_allclose(np.asarray(seen.ped_stance_stiffness),
+                               2.0 * np.asarray(generated.ped_stance_stiffness), rtol=1e-6)
