@@ -79,27 +79,31 @@ import time
 from pathlib import Path
 
 
-def _requested_devices(argv) -> int:
-    """``--devices N`` read before jax starts: the CPU device count must be set first."""
+def _requested_devices(argv):
+    """``--devices N`` read before jax starts (the CPU device count must be set first); None
+    where it is not given (all devices: on the CPU one per core)."""
     for i, a in enumerate(argv):
         if a == "--devices" and i + 1 < len(argv):
             return int(argv[i + 1])
         if a.startswith("--devices="):
             return int(a.split("=", 1)[1])
-    return 1
+    return None
 
 
-if _requested_devices(sys.argv) > 1 and "host_platform_device_count" not in os.environ.get(
-        "XLA_FLAGS", ""):
-    # Split the host CPU into N XLA devices (ignored by GPU backends).
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_"
-                               f"device_count={_requested_devices(sys.argv)}").strip()
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from jaxslide import startup  # noqa: E402  (imports no JAX backend)
+
+# Split the host CPU into one XLA device per core, or into --devices N (ignored by GPU
+# backends; XLA_FLAGS / JAX_NUM_CPU_DEVICES, where set, win), as the jaxslide program does.
+try:
+    startup.set_cpu_devices(_requested_devices(sys.argv) or startup.host_cores())
+except ValueError:  # a bad --devices value: parse_args reports it
+    pass
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from jaxslide import stages  # noqa: E402
 from jaxslide.control.sliding_ds import ControllerParams  # noqa: E402
@@ -107,7 +111,8 @@ from jaxslide.config.read import read_toml  # noqa: E402
 from jaxslide.config.run import planner_from_dict, scenario_config_from_dict  # noqa: E402
 from jaxslide.model.scenarios import ScenarioConfig, generate_scenarios  # noqa: E402
 from jaxslide.sharding import batch_mesh, shard_scenarios  # noqa: E402
-from jaxslide.simulate import SimConfig, SimParams, rollout, simulate  # noqa: E402
+from jaxslide.simulate import (SimConfig, SimParams, control_unroll, rollout,  # noqa: E402
+                               simulate)
 from jaxslide.validate import ConfigError  # noqa: E402
 
 DEFAULT_BATCHES = (1, 64, 1024, 4096)
@@ -297,7 +302,8 @@ def make_workloads(config: SimConfig, grad_config: SimConfig, forward_mode: str,
 def sim_configs(args, backend: str, planner: str = DEFAULT_PLANNER):
     """The forward and the gradient :class:`SimConfig` of ``backend`` and ``planner``."""
     common = {"horizon": args.horizon, "substeps": args.substeps,
-              "latency_steps": args.latency, "backend": backend, "planner": planner}
+              "latency_steps": args.latency, "backend": backend, "planner": planner,
+              "unroll": args.unroll}
     return SimConfig(**common), SimConfig(**common, remat=args.remat)
 
 
@@ -742,6 +748,9 @@ def parse_args(argv=None):
     ap.add_argument("--horizon", type=float, default=None,
                     help="simulated time [s] (default 2.0 = 400 control steps)")
     ap.add_argument("--substeps", type=int, default=SimConfig.substeps)
+    ap.add_argument("--unroll", type=int, default=0,
+                    help="control periods per loop iteration (SimConfig.unroll; default 0: the "
+                         "platform's, jaxslide.simulate.DEFAULT_UNROLL)")
     ap.add_argument("--latency", type=int, default=SimConfig.latency_steps,
                     help="command latency in control periods")
     ap.add_argument("--forward-mode", choices=("exact", "smooth"), default="exact",
@@ -784,10 +793,12 @@ def parse_args(argv=None):
                     help="smoke run: batches 1,64, horizon 0.5 s, 2 repeats, 8 baseline "
                          f"scenarios, C rows {QUICK_C_COUNT} scenarios of {QUICK_C_HORIZON} s")
     ap.add_argument("--json", type=Path, default=None, help="write the results to this file")
-    ap.add_argument("--devices", type=int, default=1,
+    ap.add_argument("--devices", type=int, default=None,
                     help="split each batch over this many devices (on the CPU: XLA host "
-                         "devices, one per core; default 1)")
+                         "devices; default: all, on the CPU one per core)")
     args = ap.parse_args(argv)
+    if args.devices is None:
+        args.devices = len(jax.devices())
     if not 1 <= args.devices <= len(jax.devices()):
         ap.error(f"--devices {args.devices}: this process has {len(jax.devices())} device(s)"
                  f" (on the CPU pass --devices on the command line so it is set before jax "
@@ -869,6 +880,8 @@ def main(argv=None) -> dict:
     with jax.set_mesh(args.mesh):
         report = run(args, scen_all, crowd_all)
     report["config"]["mesh_devices"] = args.devices
+    report["config"]["unroll"] = {"requested": args.unroll, "forward": control_unroll(
+        sim_configs(args, "planar")[0]), "gradient": control_unroll(sim_configs(args, "planar")[1])}
     if args.c_baseline:
         report["c_baseline"] = c_baseline(args, scen_all)
     if "mjx" in args.backend or args.c_baseline:

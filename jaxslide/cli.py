@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxslide import grouping, interrupt
+from jaxslide import grouping, interrupt, startup
 from jaxslide.control.sliding_ds import CONTROLLERS, GAIN_RANGES
 from jaxslide.control.smooth import MODES, SMOOTH
 from jaxslide.config.tune import METHODS
@@ -233,7 +233,8 @@ def _simulate(args) -> int:
                                                  indent=1))
     # The run config as read, so that the folder can be re-simulated (jaxslide render).
     (out / "config.json").write_text(json.dumps(
-        {"source": source, "config_file": str(Path(args.config).resolve())}, indent=2) + "\n")
+        {"source": source, "config_file": str(Path(args.config).resolve()),
+         "devices": startup.device_summary()}, indent=2) + "\n")
     for name in ("metrics.json", "config.json"):
         print(f"wrote {out / name}")
     return 0
@@ -517,6 +518,16 @@ def build_parser() -> argparse.ArgumentParser:
         description="Differentiable batched simulation of sliding-DS contact control "
                     "(Paez-Granados et al., ICRA 2022).")
     parser.add_argument("--version", action="version", version=f"%(prog)s {version()}")
+    parser.add_argument(
+        "--cpu-devices", metavar="N|auto", default=None,
+        help="split the host CPU into N XLA devices, the scenario batches split over them "
+             f"(default: ${startup.CPU_DEVICES_ENV} or 'auto', one per core; 1: off; GPU runs "
+             "are unchanged)")
+    parser.add_argument(
+        "--compile-cache", metavar="DIR|off", default=None,
+        help="JAX's persistent compilation cache, so that a repeated run skips compiling "
+             f"(default: ${startup.CACHE_ENV}, else $JAX_COMPILATION_CACHE_DIR, else "
+             f"{startup.default_cache_dir()}; 'off': none)")
     sub = parser.add_subparsers(dest="command", required=True)
 
     exp = sub.add_parser("experiment", help="run one of the paper's experiments")
@@ -798,6 +809,8 @@ def main(argv=None) -> int:
     from jaxslide.model.scenarios import ConfigError
 
     try:
+        # Before any JAX operation: the CPU device count is fixed once JAX's backends start.
+        startup.configure(args.cpu_devices, args.compile_cache)
         _check_outputs(args)
         interrupt.OUTPUT["out"] = getattr(args, "out", None)
         return args.func(args)

@@ -74,6 +74,10 @@ class SimConfig:
     record: also return per-step trajectories (memory ∝ batch × horizon)
     remat: rematerialise each control period in the backward pass (memory ∝ horizon ×
         carry only, at about one extra forward pass)
+    unroll: control periods per iteration of the loop over the horizon (``lax.scan``'s
+        ``unroll``); 0: :data:`DEFAULT_UNROLL` of the platform. The results do not depend on
+        it beyond float rounding; the speed does (fewer loop iterations, fusion across
+        periods; a longer compile)
     """
 
     horizon: float = 10.0
@@ -85,6 +89,7 @@ class SimConfig:
     mjcf: str = ""
     record: bool = False
     remat: bool = False
+    unroll: int = 0
     metrics: MetricConfig = MetricConfig()
 
     def __post_init__(self):
@@ -129,6 +134,20 @@ class Trajectory:
 class SimResult:
     metrics: Metrics
     trajectory: Trajectory | None = None
+
+
+#: Control periods per iteration of the horizon's loop where ``SimConfig.unroll`` is 0, per
+#: platform (``jax.default_backend()``), forward and (with ``remat``) gradient; other platforms
+#: take 1. Chosen by ``benchmarks/bench_sim.py --unroll`` (README, "Benchmarks").
+DEFAULT_UNROLL = {"cpu": (1, 1), "gpu": (1, 1)}
+
+
+def control_unroll(config: SimConfig) -> int:
+    """The ``unroll`` of the loop over control periods for ``config`` on this platform."""
+    if config.unroll:
+        return config.unroll
+    forward, gradient = DEFAULT_UNROLL.get(jax.default_backend(), (1, 1))
+    return gradient if config.remat else forward
 
 
 #: Physics sub-steps are unrolled when there are at most this many and ``config.remat`` is
@@ -225,7 +244,7 @@ def rollout(params: SimParams, scenario: Scenarios, config: SimConfig) -> SimRes
     # The sensor noise of every period, drawn in one vectorised call (T × 6 floats, 48 kB for
     # 10 s) and fed to the scan: one threefry pass instead of a small rolled loop per period.
     noise = jax.random.normal(scenario.key, (n_steps, 6), dtype=jnp.result_type(float))
-    carry, trajectory = jax.lax.scan(body, carry0, noise)
+    carry, trajectory = jax.lax.scan(body, carry0, noise, unroll=control_unroll(config))
     metrics = finalize_metrics(carry[-1], horizon=n_steps * dt_control, dt=dt_control,
                                force_limit=ctrl.sliding.force_limit, attractor=scenario.attractor)
     return SimResult(metrics=metrics, trajectory=trajectory)

@@ -22,7 +22,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-from evosax.algorithms import CMA_ES
 
 
 class Optimizer(NamedTuple):
@@ -82,6 +81,10 @@ def cmaes(population_value, dimension: int, population: int, sigma: float,
     fold_in(key(seed), g): a resumed run draws what the uninterrupted one would).
     The step's training objective is the mean over the generation's candidates.
     """
+    # Imported here: evosax runs JAX operations when imported, which would start JAX's
+    # backends before the command line has split the CPU (jaxslide.startup).
+    from evosax.algorithms import CMA_ES
+
     strategy = CMA_ES(population_size=population, solution=jnp.zeros(dimension))
     params = strategy.default_params.replace(std_init=jnp.asarray(sigma))
     key = jax.random.PRNGKey(seed)

@@ -240,7 +240,8 @@ def tune(config: TuneConfig, out, resume: bool = False, progress: bool = True,
               "held_out_scenarios": s.eval_count, "eval_mode": s.eval_mode,
               "gains_before": gains_before, "gains_after": gains_after,
               "before": before, "after": after,
-              "seconds": curves[-1]["seconds"], "device": jax.devices()[0].device_kind}
+              "seconds": curves[-1]["seconds"], "device": jax.devices()[0].device_kind,
+              "device_count": jax.device_count()}
     if config.plants is not None:
         p = config.plants
         report["plants"] = {"files": list(p.files), "draws": p.draws, "spread": p.spread,
