@@ -22,11 +22,13 @@ each device (it cannot be split evenly), ``simulate`` pads it with copies of sce
 the next multiple of D, gives each device its slice and drops the padding's results (which
 are then replicated rather than sharded). A multiple of D wastes no device time.
 
-The CPU backend has one device unless XLA is told otherwise, before ``jax`` is imported::
+The CPU backend has one device unless JAX is told otherwise before its first operation. The
+``jaxslide`` program splits it into one device per core by default; from Python::
 
-    XLA_FLAGS=--xla_force_host_platform_device_count=2 python ...
+    import jaxslide.startup
+    jaxslide.startup.configure()     # or configure(cpu_devices=2); see jaxslide.startup
 
-XLA:CPU then runs each device's program on its own thread, so the batch's two halves run
+(or ``XLA_FLAGS=--xla_force_host_platform_device_count=2`` in the environment). XLA:CPU then runs each device's program on its own thread, so the batch's two halves run
 in parallel on two cores: about twice the throughput on the 2-core CI machine when its
 second core is idle (README, "Several devices and hosts").
 
