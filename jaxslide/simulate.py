@@ -12,8 +12,9 @@ The physics backend, the planner and the estimator are stages chosen by name in
 
 Performance notes (``benchmarks/bench_sim.py`` measures them; numbers in the README): on the CPU
 backend the batch is simulated in sequential sub-batches small enough that XLA keeps every
-reduction in its own loop fusions (see :data:`CPU_MAX_REDUCE_ELEMENTS`); the sensor noise of
-the whole horizon is drawn with ``jax.random`` before the loop; and without ``config.remat``
+reduction in its own loop fusions (see :data:`CPU_MAX_REDUCE_ELEMENTS`); the sensor noise is
+drawn :data:`NOISE_CHUNK` control periods at a time, vectorised, so that its memory does not
+grow with the horizon (:func:`scan_periods`); and without ``config.remat``
 the physics sub-steps are unrolled. None of this changes the model: the results are those
 of a plain ``vmap`` over the batch up to float rounding (XLA:CPU rounding already depends on
 the batch size; with sub-steps rolled, i.e. with remat, the results equal a plain ``vmap`` at
@@ -41,6 +42,7 @@ from jaxslide.metrics import (MetricConfig, Metrics, finalize_metrics, init_metr
                               update_metric_state)
 from jaxslide.model.params import PlantParams
 from jaxslide.model.scenarios import Scenarios, with_pedestrian_model
+from jaxslide.noise import check_supported, normal_rows
 from jaxslide.pytree import pytree_dataclass
 from jaxslide.ranges import SIMULATION
 from jaxslide.validate import check_fields
@@ -172,6 +174,39 @@ def start_distance(params: SimParams, scenarios: Scenarios, config: SimConfig) -
     return jnp.linalg.norm(scenarios.attractor - start, axis=-1)
 
 
+#: Control periods whose sensor noise is drawn together (:func:`scan_periods`): the noise in
+#: memory is this many periods' per scenario (with threefry's temporaries about 3 kB in
+#: float32), whatever the horizon.
+NOISE_CHUNK = 32
+
+
+def scan_periods(body, carry, key, n_steps: int, unroll: int = 1):
+    """``lax.scan(body, carry, noise)`` over ``n_steps`` control periods, with ``noise`` the
+    scenario's sensor noise ``jax.random.normal(key, (n_steps, 6))``, row k fed to period k,
+    drawn :data:`NOISE_CHUNK` periods at a time (:func:`jaxslide.noise.normal_rows`: the same
+    numbers, bit for bit) inside an outer loop over the chunks, so that no (n_steps, 6) array
+    is made. Returns (carry, stacked outputs of ``body`` over the n_steps periods)."""
+    check_supported()
+    dtype = jnp.result_type(float)
+    chunk = min(NOISE_CHUNK, n_steps)
+    full, rest = divmod(n_steps, chunk)
+
+    def run_chunk(carry, start, count):
+        return jax.lax.scan(body, carry, normal_rows(key, start, count, 6, dtype),
+                            unroll=max(1, min(unroll, count)))
+
+    if full == 1:
+        carry, out = run_chunk(carry, 0, chunk)
+    else:
+        carry, out = jax.lax.scan(lambda c, i: run_chunk(c, i * chunk, chunk), carry,
+                                  jnp.arange(full, dtype=jnp.int32))
+        out = jax.tree_util.tree_map(lambda x: x.reshape((full * chunk,) + x.shape[2:]), out)
+    if rest:
+        carry, tail = run_chunk(carry, full * chunk, rest)
+        out = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), out, tail)
+    return carry, out
+
+
 def rollout(params: SimParams, scenario: Scenarios, config: SimConfig) -> SimResult:
     """Simulate one scenario (no batch axis). See :func:`simulate`."""
     backend = stages.backend_of(config)
@@ -241,10 +276,8 @@ def rollout(params: SimParams, scenario: Scenarios, config: SimConfig) -> SimRes
         return (new_plant, ctrl_state, est_state, queue, mstate), record
 
     body = jax.checkpoint(control_period) if config.remat else control_period
-    # The sensor noise of every period, drawn in one vectorised call (T × 6 floats, 48 kB for
-    # 10 s) and fed to the scan: one threefry pass instead of a small rolled loop per period.
-    noise = jax.random.normal(scenario.key, (n_steps, 6), dtype=jnp.result_type(float))
-    carry, trajectory = jax.lax.scan(body, carry0, noise, unroll=control_unroll(config))
+    carry, trajectory = scan_periods(body, carry0, scenario.key, n_steps,
+                                     control_unroll(config))
     metrics = finalize_metrics(carry[-1], horizon=n_steps * dt_control, dt=dt_control,
                                force_limit=ctrl.sliding.force_limit, attractor=scenario.attractor)
     return SimResult(metrics=metrics, trajectory=trajectory)
