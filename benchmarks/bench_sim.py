@@ -29,6 +29,23 @@ rows; the report's ``ratios`` divide the batched rows by them (and MJX by planar
     python benchmarks/bench_sim.py --backend planar,mjx --batches 256,1024 --horizon 1
     python benchmarks/bench_sim.py --crowd --batches 256,1024   # 8 pedestrians vs 1
     python benchmarks/bench_sim.py --crowd --planners linear_ds,modulated_ds,vo_assist
+    python benchmarks/bench_sim.py --roofline --batches 4096 --horizon 1   # + cost per step
+
+Roofline (``--roofline``): for each compiled forward and gradient function, XLA's cost
+analysis per scenario-control-step (flops, transcendentals, bytes accessed) with every
+``while`` loop counted its trip count (XLA's own numbers count a loop body once; see
+``benchmarks/roofline.py``), the kernels per control period of the whole batch, the measured
+time per control period over that count (the time per kernel: a launch-bound loop shows the
+launch latency), and, where the device's peak HBM bandwidth and FP32 flop rate are known
+(``roofline.DEVICE_PEAKS``: H100 SXM and PCIe, H200; else ``--peak-bandwidth`` and
+``--peak-flops``), the bound min(bandwidth / bytes, flop rate / flops) per step in
+scenario-steps/s and the fraction of it the timed throughput reaches: in each row's
+``forward_roofline`` and ``grad_roofline`` (an ``error`` entry where the analysis failed),
+and a table after the rows.
+
+A batch whose compilation or run fails on the device (out of memory) is recorded as a row
+with an ``error`` and no numbers; larger batches of the same backend are then skipped
+(recorded likewise), and the run goes on.
 
 Crowd (``--crowd``): each backend's rows are timed per batch, one after the other, on the
 usual single-pedestrian scenarios (the rows above, unchanged: linear DS) and then, once per
@@ -100,7 +117,9 @@ import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+import roofline  # noqa: E402  (benchmarks/roofline.py)
 from jaxslide import stages  # noqa: E402
 from jaxslide.control.sliding_ds import ControllerParams  # noqa: E402
 from jaxslide.config.read import read_toml  # noqa: E402
@@ -313,6 +332,8 @@ def bench_row(args, scen, b: int, n_steps: int, fwd_params, grad_params, forward
     row["forward_s"] = t = statistics.median(samples)
     row["forward_timed_calls"] = len(samples)
     row["forward_steps_per_s"] = b * n_steps / t
+    if args.roofline:
+        row["forward_roofline"] = roofline_point(args, compiled, b, n_steps, t)
     del compiled
     if not args.no_grad:
         compiled, row["grad_compile_s"] = compile_timed(gradient, sliding, grad_params, scen)
@@ -321,6 +342,8 @@ def bench_row(args, scen, b: int, n_steps: int, fwd_params, grad_params, forward
         row["grad_s"] = t = statistics.median(samples)
         row["grad_timed_calls"] = len(samples)
         row["grad_steps_per_s"] = b * n_steps / t
+        if args.roofline:
+            row["grad_roofline"] = roofline_point(args, compiled, b, n_steps, t)
         value, grads = compiled(sliding, grad_params, scen)
         row["grad_finite"] = bool(np.isfinite(float(value)) and all(
             np.all(np.isfinite(np.asarray(g))) for g in jax.tree_util.tree_leaves(grads)))
@@ -330,6 +353,32 @@ def bench_row(args, scen, b: int, n_steps: int, fwd_params, grad_params, forward
                    grad_steps_per_s=None, grad_finite=None)
     row["peak_memory_mb"] = peak_memory_mb()
     return row
+
+
+def roofline_point(args, compiled, b: int, n_steps: int, seconds: float) -> dict:
+    """:func:`roofline.roofline` of one compiled workload; a failed analysis is recorded as
+    ``{"error": ...}`` (the timing stands)."""
+    try:
+        return roofline.roofline(compiled, b, n_steps, seconds, args.peaks,
+                                 devices=args.devices)
+    except Exception as e:  # noqa: BLE001 - an analysis failure must not lose the row
+        return {"error": f"{type(e).__name__}: {e}"}
+
+
+#: The numeric fields of a row, None in a row whose batch failed (:func:`error_row`).
+ROW_FIELDS = ("compile_s", "forward_temp_mb", "forward_s", "forward_steps_per_s",
+              "grad_compile_s", "grad_temp_mb", "grad_s", "grad_steps_per_s", "grad_finite",
+              "peak_memory_mb")
+
+
+def error_row(b: int, error: str) -> dict:
+    """The row of a batch that failed (or was skipped): its ``error`` and no numbers."""
+    return {"batch": b, "error": error, **dict.fromkeys(ROW_FIELDS),
+            "forward_timed_calls": 0, "grad_timed_calls": 0}
+
+
+def out_of_memory(error: str) -> bool:
+    return "RESOURCE_EXHAUSTED" in error or "out of memory" in error.lower()
 
 
 def crowd_scenarios(count: int, seed: int):
@@ -401,9 +450,21 @@ def bench_backend(args, backend: str, scen_all, crowd_all=None) -> dict:
                                                    args.forward_mode,
                                                    args.planner_params[name][0])[:4]
 
+    oom = []  # the first error that ran out of memory: larger batches are skipped
+
     def rows_of(scenarios, b, workloads):
-        scen = jax.block_until_ready(shard_scenarios(scenarios.take(slice(0, b)), args.mesh))
-        return bench_row(args, scen, b, n_steps, *workloads, timing)
+        if oom:
+            return error_row(b, f"skipped: a smaller batch ran out of memory ({oom[0]})")
+        try:
+            scen = jax.block_until_ready(shard_scenarios(scenarios.take(slice(0, b)),
+                                                         args.mesh))
+            return bench_row(args, scen, b, n_steps, *workloads, timing)
+        except (jax.errors.JaxRuntimeError, MemoryError) as e:
+            error = f"{type(e).__name__}: {e}"
+            if out_of_memory(error):
+                oom.append(f"batch {b}")
+            print(f"batch {b}: {error.splitlines()[0][:200]}", flush=True)
+            return error_row(b, error)
 
     results = []
     by_planner = {name: [] for name in crowd_workloads}
@@ -413,7 +474,8 @@ def bench_backend(args, backend: str, scen_all, crowd_all=None) -> dict:
         for name, workloads in crowd_workloads.items():
             by_planner[name].append(rows_of(crowd_all, b, workloads))
             _print_row(by_planner[name][-1], f"crowd {name}")
-    out = {"results": results, "largest_batch": results[-1]["batch"]}
+    timed = [r for r in results if r["forward_steps_per_s"] is not None] or results
+    out = {"results": results, "largest_batch": timed[-1]["batch"]}
     if crowd_all is not None:
         out["crowd_results_by_planner"] = by_planner
         if DEFAULT_PLANNER in by_planner:
@@ -448,7 +510,8 @@ def bench_backend(args, backend: str, scen_all, crowd_all=None) -> dict:
             "per_scenario_ms": 1e3 * base_t / nb,
         },
         baseline_steps_per_s=baseline,
-        speedup_vs_baseline=results[-1]["forward_steps_per_s"] / baseline)
+        speedup_vs_baseline=(timed[-1]["forward_steps_per_s"] / baseline
+                             if timed[-1]["forward_steps_per_s"] is not None else None))
     return out
 
 
@@ -554,7 +617,7 @@ def paired_ratios(rows: list[dict], reference: list[dict]) -> list[dict]:
     out = []
     for r in rows:
         p = ref.get(r["batch"])
-        if p is None:
+        if p is None or r["forward_steps_per_s"] is None or p["forward_steps_per_s"] is None:
             continue
         grad = (r["grad_steps_per_s"] / p["grad_steps_per_s"]
                 if r["grad_steps_per_s"] and p["grad_steps_per_s"] else None)
@@ -580,7 +643,7 @@ def ratios(backends: dict, c_rows: dict | None) -> dict:
             out[f"{name}_over_c"] = [
                 {"batch": r["batch"], **{f"forward_over_{c}": r["forward_steps_per_s"]
                                          / c_rows[c]["steps_per_s"] for c in C_ROWS}}
-                for r in bench["results"]]
+                for r in bench["results"] if r["forward_steps_per_s"] is not None]
         if "crowd_results" in bench:
             out[f"{name}_crowd_over_single"] = paired_ratios(bench["crowd_results"],
                                                              bench["results"])
@@ -708,7 +771,7 @@ def _print_summary(report: dict) -> None:
               f"rollouts): {report['baseline_steps_per_s']:.3e} steps/s "
               f"({b['per_scenario_ms']:.2f} ms/scenario)")
         print(f"batched forward at batch {report['backends']['planar']['largest_batch']} vs "
-              f"baseline: {report['speedup_vs_baseline']:.1f}x")
+              f"baseline: {_fmt(report['speedup_vs_baseline'], '.1f')}x")
     c = report.get("c_baseline")
     if c is not None:
         print(f"MuJoCo C, {c['scenarios']} scenarios one at a time, {c['horizon']} s each "
@@ -717,10 +780,40 @@ def _print_summary(report: dict) -> None:
             r = c[name]
             print(f"  {name:<18} {r['steps_per_s']:.3e} steps/s "
                   f"({r['substeps_per_s']:.3e} sub-steps/s)")
+    if "roofline" in report:
+        _print_roofline(report)
     for key, rows in report.get("ratios", {}).items():
         for r in rows:
             parts = ", ".join(f"{k} {_fmt(v, '.3g')}" for k, v in r.items() if k != "batch")
             print(f"{key} at batch {r['batch']}: {parts}")
+
+
+def _print_roofline(report: dict) -> None:
+    """The roofline table: per backend, batch and workload, XLA's bytes and flops per
+    scenario-step, kernels per control period, time per kernel, the bound and the fraction."""
+    peaks = report["roofline"]["peaks"]
+    print(f"roofline ({peaks['device_kind']}: bandwidth "
+          f"{_fmt(peaks['bandwidth_bytes_per_s'], '.3g')} B/s, FP32 "
+          f"{_fmt(peaks['flops_per_s'], '.3g')} flop/s; {peaks['source']}); per scenario-step:")
+    print(f"{'backend':<8} {'batch':>7} {'work':<8} {'bytes':>9} {'flops':>9} {'loop bytes':>10} "
+          f"{'kernels':>8} {'us/kernel':>9} {'steps/s':>10} {'bound':>10} {'by':>9} "
+          f"{'fraction':>8}")
+    for name, bench in report["backends"].items():
+        for row in bench["results"]:
+            for work in ("forward", "grad"):
+                r = row.get(f"{work}_roofline")
+                if r is None:
+                    continue
+                head = f"{name:<8} {row['batch']:>7} {work:<8}"
+                if "error" in r:
+                    print(f"{head} error: {r['error'].splitlines()[0][:120]}")
+                    continue
+                us = None if r["seconds_per_kernel"] is None else 1e6 * r["seconds_per_kernel"]
+                print(f"{head} {r['per_step']['bytes accessed']:9.4g} "
+                      f"{r['per_step']['flops']:9.4g} {r['loop_per_step']['bytes accessed']:10.4g} "
+                      f"{r['kernels_per_period']:8d} {_fmt(us, '.3g'):>9} "
+                      f"{r['steps_per_s']:10.3e} {_fmt(r['bound_steps_per_s'], '.3e'):>10} "
+                      f"{_fmt(r['bound_by'], '>9'):>9} {_fmt(r['fraction_of_bound'], '.3g'):>8}")
 
 
 def _batches(text: str) -> list[int]:
@@ -784,6 +877,16 @@ def parse_args(argv=None):
                     help="smoke run: batches 1,64, horizon 0.5 s, 2 repeats, 8 baseline "
                          f"scenarios, C rows {QUICK_C_COUNT} scenarios of {QUICK_C_HORIZON} s")
     ap.add_argument("--json", type=Path, default=None, help="write the results to this file")
+    ap.add_argument("--roofline", action="store_true",
+                    help="also report XLA's cost per scenario-step (flops, bytes), the kernels "
+                         "per control period, the device's roofline bound and the fraction "
+                         "of it reached (benchmarks/roofline.py)")
+    ap.add_argument("--peak-bandwidth", type=float, default=None,
+                    help="with --roofline: the device's peak memory bandwidth [B/s] (default: "
+                         "the data sheet's for a known GPU, else unknown)")
+    ap.add_argument("--peak-flops", type=float, default=None,
+                    help="with --roofline: the device's peak FP32 rate [flop/s] (default: "
+                         "the data sheet's for a known GPU, else unknown)")
     ap.add_argument("--devices", type=int, default=1,
                     help="split each batch over this many devices (on the CPU: XLA host "
                          "devices, one per core; default 1)")
@@ -814,6 +917,13 @@ def parse_args(argv=None):
         args.planner_params = crowd_planner_params(args.planners) if args.crowd else {}
     except (ConfigError, OSError) as e:
         ap.error(f"--crowd: {e}")
+    for flag, value in (("--peak-bandwidth", args.peak_bandwidth),
+                        ("--peak-flops", args.peak_flops)):
+        if value is not None and not args.roofline:
+            ap.error(f"{flag} {value:g}: only used with --roofline")
+        if value is not None and not value > 0:
+            ap.error(f"{flag} {value:g}: give a positive rate")
+    args.peaks = roofline.device_peaks(args.peak_bandwidth, args.peak_flops)
     args.mesh = batch_mesh(jax.devices()[:args.devices])
     q = args.quick
     if args.batches is None:
@@ -874,6 +984,15 @@ def main(argv=None) -> dict:
     if "mjx" in args.backend or args.c_baseline:
         report["versions"].update(mujoco_versions())
     report["ratios"] = ratios(report["backends"], report.get("c_baseline"))
+    if args.roofline:
+        report["roofline"] = {
+            "peaks": args.peaks, "devices": args.devices,
+            "per_step": "cost of one call with every while loop run its known trip count, "
+                        "/ (batch x control steps)",
+            "loop_per_step": "the control-period loops only (set-up and metrics excluded)",
+            "kernels_per_period": "kernel launches per control period of the whole batch",
+            "bound": "devices x min(peak bandwidth / bytes accessed, peak FP32 rate / flops) "
+                     "per scenario-step (per_step)"}
     report["load_average"] = {"start": load_start, "end": load_average()}
     _print_summary(report)
     if args.json is not None:
