@@ -37,7 +37,9 @@ latency, gains and objective):
    predicts the step's bytes; if they exceed the device's limit (the allocator's
    ``bytes_limit``; on the CPU the host's physical memory) the step is not run and the
    report says so, with the devices that would be needed (N is never changed silently).
-   The compiled step's own ``memory_analysis`` is reported beside the prediction.
+   The compiled step's own ``memory_analysis`` (``compiled_bytes``: per device, the
+   program each device runs) is reported beside the prediction (``predicted_bytes``: all
+   devices together, a·D + b·N).
 
 3. With ``--devices D`` > 1: the same step on the same scenarios split over D devices
    through the sharding path of :mod:`jaxslide.sharding` (``jax.set_mesh`` of a D-device
@@ -518,8 +520,9 @@ def _print_summary(report: dict) -> None:
         pred = s.get("predicted_bytes")
         print(f"{label}: compile {s['compile_s']:.1f} s, step {s['step_s']:.3f} s "
               f"({s['timed_calls']} timed), {s['steps_per_s']:.3e} scenario-steps/s, peak "
-              f"{peak} MiB, compiled {_mib(s['compiled_bytes']['total'])} MiB"
-              + ("" if pred is None else f" (fit predicted {_mib(pred)} MiB)"))
+              f"{peak} MiB, compiled {_mib(s['compiled_bytes']['total'])} MiB per device"
+              + ("" if pred is None else
+                 f" (fit predicted {_mib(pred / s['devices'])} MiB per device)"))
     c = report.get("comparison")
     if c is not None:
         if "error" in c:
