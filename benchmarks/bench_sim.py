@@ -818,7 +818,7 @@ def _print_roofline(report: dict) -> None:
                 us = None if r["seconds_per_kernel"] is None else 1e6 * r["seconds_per_kernel"]
                 print(f"{head} {r['per_step']['bytes accessed']:9.4g} "
                       f"{r['per_step']['flops']:9.4g} {r['loop_per_step']['bytes accessed']:10.4g} "
-                      f"{r['kernels_per_period']:8d} {_fmt(us, '.3g'):>9} "
+                      f"{r['kernels_per_period']:8.1f} {_fmt(us, '.3g'):>9} "
                       f"{r['steps_per_s']:10.3e} {_fmt(r['bound_steps_per_s'], '.3e'):>10} "
                       f"{_fmt(r['bound_by'], '>9'):>9} {_fmt(r['fraction_of_bound'], '.3g'):>8}")
 

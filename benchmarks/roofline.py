@@ -4,11 +4,14 @@ the device's roofline bound from it (``bench_sim.py --roofline``).
 XLA's cost analysis (``compiled.cost_analysis()``: flops, transcendentals, bytes accessed)
 counts the body of a ``while`` loop ONCE, whatever its trip count (checked at run time by
 :func:`while_accounting` on a toy loop of the same backend, so a backend that multiplies by
-the trip count is handled too). The simulation is one ``while`` (``lax.scan``) over the T
-control periods, with the physics sub-steps a nested loop where they are rolled (the
-gradient with remat), the CPU's sequential sub-batches an outer one (``lax.map``), and the
-gradient's backward pass a second loop of T trips. So the whole-executable numbers are
-those of roughly one control period plus the set-up, and cannot be divided by N × T.
+the trip count is handled too). The simulation loops over the T control periods in chunks of
+:data:`jaxslide.simulate.NOISE_CHUNK` (an outer loop over the chunks, each drawing its sensor
+noise and running an inner loop over its periods; a remainder chunk after it), all in the
+``jax.named_scope`` :data:`HORIZON_SCOPE`; the physics sub-steps are a nested loop where they
+are rolled (the gradient with remat), the CPU's sequential sub-batches an outer one
+(``lax.map``), and the gradient's backward pass has loops of its own. So the whole-executable
+numbers are those of roughly one control period plus the set-up, and cannot be divided by
+N × T.
 
 This module reads the loops from the optimised HLO (``compiled.as_text()``; each ``while``
 carries XLA's ``known_trip_count``), costs each loop body on its own (the body computation
@@ -17,15 +20,16 @@ made the entry of a module of its own and handed to the same backend's cost anal
 own cost plus, for each loop in it, trip count × the body's expanded cost. Dividing the
 entry's expanded cost by N × T (N the scenarios per device's program, T control periods)
 gives the cost per scenario-step, the set-up and the metrics' finalisation amortised over
-the horizon (``per_step``); the control-period loops alone (the loops of T trips) give
-``loop_per_step``, which does not depend on the horizon (``tests/test_bench_sim_roofline.py``
-checks 1 s against 2 s).
+the horizon (``per_step``); the loops over the horizon alone (the outermost loops of the
+scope, found by their ``op_name`` metadata) give ``loop_per_step``, which does not depend on
+the horizon (``tests/test_bench_sim_roofline.py`` checks 256 periods against 512).
 
 Kernels: the instructions of a loop body that launch work on the device (fusions, custom
 calls, copies and any other unfused operation; not parameters, tuples, tuple elements,
 constants, bitcasts), nested loops counted trip-count times, the loop's condition once per
-trip. Per control period of the whole batch: the control-period loops' kernels, times the
-outer loops' trips (the CPU sub-batches), over every such loop (forward and backward pass).
+trip. Per control period of the whole batch: the horizon loops' kernels times their trips
+and the outer loops' trips (the CPU sub-batches), summed over every such loop (forward and
+backward pass), over T.
 The measured time per control period divided by that count is the time per kernel launch
 the run achieved: a few microseconds on a GPU means the loop is launch-bound, not
 bandwidth-bound.
@@ -69,6 +73,9 @@ _OPCODE = re.compile(r"^\s*(?:ROOT )?%?[^\s=]+ = (?:\((?:[^()]|\([^()]*\))*\)|\S
 _TRIP = re.compile(r'"known_trip_count":\{"n":"(\d+)"\}')
 _BODY = re.compile(r"\bbody=%?([^\s,}]+)")
 _CONDITION = re.compile(r"\bcondition=%?([^\s,}]+)")
+_OP_NAME = re.compile(r'op_name="([^"]*)"')
+#: The simulation's name of its loops over the horizon (jaxslide.simulate.HORIZON_SCOPE).
+HORIZON_SCOPE = "horizon"
 _CALLED = re.compile(r"\b(?:calls|to_apply|body|condition)=%?([^\s,}]+)")
 _BRANCHES = re.compile(r"\bbranch_computations=\{([^}]*)\}")
 
@@ -113,10 +120,11 @@ class HloModuleText:
                 out.update(x.strip().lstrip("%") for x in group.split(","))
         return out & set(self.computations)
 
-    def loops(self, name: str) -> list[tuple[str, str, int]]:
+    def loops(self, name: str, with_lines: bool = False) -> list[tuple]:
         """(body, condition, trip count) of each ``while`` in ``name`` and in the
-        computations it calls through ``call``/``conditional``; a loop without a known trip
-        count raises (its cost cannot be expanded)."""
+        computations it calls through ``call``/``conditional`` (with ``with_lines``, the
+        instruction's line as a fourth element); a loop without a known trip count raises
+        (its cost cannot be expanded)."""
         out = []
         for line in self.instructions(name):
             op = opcode(line)
@@ -126,10 +134,10 @@ class HloModuleText:
                     raise ValueError(f"while loop without known_trip_count in {name}: "
                                      f"{line.strip()[:120]}")
                 out.append((_BODY.search(line).group(1), _CONDITION.search(line).group(1),
-                            int(trip.group(1))))
+                            int(trip.group(1))) + ((line,) if with_lines else ()))
             elif op in ("call", "conditional"):
                 for callee in self.called_by_line(line):
-                    out.extend(self.loops(callee))
+                    out.extend(self.loops(callee, with_lines))
         return out
 
     def called_by_line(self, line: str) -> list[str]:
@@ -197,7 +205,7 @@ def while_accounting() -> str:
 class ExpandedCost:
     """The cost of an optimised module with every loop counted trip-count times."""
 
-    def __init__(self, text: str, control_trips: int):
+    def __init__(self, text: str, control_trips: int | None = None):
         self.module = HloModuleText(text)
         self.control_trips = control_trips
         self.accounting = while_accounting()
@@ -245,17 +253,33 @@ class ExpandedCost:
         return out
 
     def control_loops(self, name=None, multiplier: int = 1) -> list[tuple[str, str, int]]:
-        """(body, condition, runs): every loop of ``control_trips`` trips (a control-period
-        loop) reached from ``name`` (default the entry), with how many times it runs per
-        call (the product of the trips of the loops around it); not looking inside one."""
+        """(body, condition, runs): the outermost loops over the control periods reached from
+        ``name`` (default the entry), with how many times each runs per call (the product of
+        the trips of the loops around it, e.g. the CPU's sub-batches); not looking inside
+        one. They are the ``while`` loops of the simulation's ``jax.named_scope``
+        (:data:`jaxslide.simulate.HORIZON_SCOPE`, found in the instructions' metadata), or
+        with ``control_trips`` given, the loops of that many trips (programs without the
+        scope)."""
         name = self.module.entry if name is None else name
         out = []
-        for body, cond, trip in self.module.loops(name):
-            if trip == self.control_trips:
+        for body, cond, trip, line in self.module.loops(name, with_lines=True):
+            if (self.control_trips is None and is_horizon_loop(line)) or trip == self.control_trips:
                 out.append((body, cond, multiplier))
             else:
                 out.extend(self.control_loops(body, multiplier * trip))
         return out
+
+
+def is_horizon_loop(line: str) -> bool:
+    """Whether a ``while`` instruction is a loop of :data:`jaxslide.simulate.HORIZON_SCOPE`:
+    its ``op_name`` ends in ``.../horizon/while`` (the scope possibly wrapped by
+    transformations, as ``vmap(horizon)``)."""
+    m = _OP_NAME.search(line)
+    if m is None:
+        return False
+    parts = m.group(1).split("/")
+    return (len(parts) >= 2 and parts[-1] == "while"
+            and re.fullmatch(rf"(?:[\w]+\()*{HORIZON_SCOPE}\)*", parts[-2]) is not None)
 
 
 def device_peaks(bandwidth: float | None = None, flops: float | None = None) -> dict:
@@ -289,22 +313,30 @@ def roofline(compiled, batch: int, control_steps: int, seconds: float, peaks: di
     ``seconds_per_period``, ``seconds_per_kernel``, ``bound_steps_per_s`` (min of the
     bandwidth and the flop bound; None without peaks), ``bound_by`` and ``fraction_of_bound``.
     """
-    cost = ExpandedCost(compiled.as_text(), control_steps)
+    cost = ExpandedCost(compiled.as_text())
     entry = cost.module.entry
     scenario_steps = batch * control_steps / devices  # one device's program
     whole = cost.expanded(entry)
     loops = cost.control_loops()
     if not loops:
-        raise ValueError(f"no while loop of {control_steps} trips (the control periods) in "
-                         f"the compiled module")
+        raise ValueError(f"no loop of the simulation's {HORIZON_SCOPE!r} scope (the control "
+                         f"periods) in the compiled module")
+    trips = {body: trip for body, _, trip in cost.module.loops(entry)}
+    trips.update({b: t for name in cost.module.computations
+                  for b, _, t in cost.module.loops(name)})
     loop_total = {k: 0.0 for k in COST_KEYS}
     kernels = Counter()
     for body, cond, runs in loops:
+        # runs × trips: every trip of every horizon loop (the chunks of periods, the
+        # remainder), over all of which the T control periods are spread.
         inner, cond_cost = cost.expanded(body), cost.xla_cost(cond)
+        n = runs * trips[body]
         for k in COST_KEYS:
-            loop_total[k] += runs * control_steps * (inner[k] + cond_cost[k])
+            loop_total[k] += n * (inner[k] + cond_cost[k])
         for k, v in (cost.kernels(body) + cost.kernels(cond)).items():
-            kernels[k] += runs * v
+            kernels[k] += n * v
+    # Per control period of the whole batch (forward and backward pass together).
+    kernels = Counter({k: v / control_steps for k, v in kernels.items()})
     xla = compiled.cost_analysis()
     xla = xla[0] if isinstance(xla, (list, tuple)) else xla
     per_step = {k: whole[k] / scenario_steps for k in COST_KEYS}

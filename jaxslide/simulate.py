@@ -178,6 +178,8 @@ def start_distance(params: SimParams, scenarios: Scenarios, config: SimConfig) -
 #: memory is this many periods' per scenario (with threefry's temporaries about 3 kB in
 #: float32), whatever the horizon.
 NOISE_CHUNK = 32
+#: ``jax.named_scope`` of the loops over the control periods (:func:`scan_periods`).
+HORIZON_SCOPE = "horizon"
 
 
 def scan_periods(body, carry, key, n_steps: int, unroll: int = 1):
@@ -192,18 +194,23 @@ def scan_periods(body, carry, key, n_steps: int, unroll: int = 1):
     full, rest = divmod(n_steps, chunk)
 
     def run_chunk(carry, start, count):
-        return jax.lax.scan(body, carry, normal_rows(key, start, count, 6, dtype),
-                            unroll=max(1, min(unroll, count)))
+        with jax.named_scope("sensor_noise"):
+            rows = normal_rows(key, start, count, 6, dtype)
+        return jax.lax.scan(body, carry, rows, unroll=max(1, min(unroll, count)))
 
-    if full == 1:
-        carry, out = run_chunk(carry, 0, chunk)
-    else:
-        carry, out = jax.lax.scan(lambda c, i: run_chunk(c, i * chunk, chunk), carry,
-                                  jnp.arange(full, dtype=jnp.int32))
-        out = jax.tree_util.tree_map(lambda x: x.reshape((full * chunk,) + x.shape[2:]), out)
-    if rest:
-        carry, tail = run_chunk(carry, full * chunk, rest)
-        out = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), out, tail)
+    # The loops over the horizon carry this name in the compiled program's metadata, by which
+    # benchmarks/roofline.py finds them.
+    with jax.named_scope(HORIZON_SCOPE):
+        if full == 1:
+            carry, out = run_chunk(carry, 0, chunk)
+        else:
+            carry, out = jax.lax.scan(lambda c, i: run_chunk(c, i * chunk, chunk), carry,
+                                      jnp.arange(full, dtype=jnp.int32))
+            out = jax.tree_util.tree_map(lambda x: x.reshape((full * chunk,) + x.shape[2:]),
+                                         out)
+        if rest:
+            carry, tail = run_chunk(carry, full * chunk, rest)
+            out = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), out, tail)
     return carry, out
 
 

@@ -60,18 +60,20 @@ def test_expanded_cost_of_nested_loops_equals_the_unrolled_program():
     assert [runs for _, _, runs in cost.control_loops()] == [3]
 
 
-def _check_point(r, batch, steps, seconds):
+def _check_point(r, batch, steps, seconds, devices=1):
     for key in ("per_step", "loop_per_step"):
         for name in ("flops", "bytes accessed"):
             assert math.isfinite(r[key][name]) and r[key][name] > 0, (key, name, r[key])
         assert r["loop_per_step"][name] <= r["per_step"][name]
-    assert r["kernels_per_period"] > 0 and sum(r["kernels_by_opcode"].values()) == \
-        r["kernels_per_period"]
+    assert r["kernels_per_period"] > 0
+    np.testing.assert_allclose(sum(r["kernels_by_opcode"].values()), r["kernels_per_period"],
+                               rtol=FIELD_RTOL)
     np.testing.assert_allclose(r["steps_per_s"], batch * steps / seconds, rtol=FIELD_RTOL)
     np.testing.assert_allclose(r["seconds_per_kernel"],
                                seconds / steps / r["kernels_per_period"], rtol=FIELD_RTOL)
-    bandwidth = PEAK_BANDWIDTH / r["per_step"]["bytes accessed"]
-    flops = PEAK_FLOPS / r["per_step"]["flops"]
+    # per_step is one device's program's; the bound is the devices' together.
+    bandwidth = devices * PEAK_BANDWIDTH / r["per_step"]["bytes accessed"]
+    flops = devices * PEAK_FLOPS / r["per_step"]["flops"]
     np.testing.assert_allclose(r["bound_steps_per_s"], min(bandwidth, flops), rtol=FIELD_RTOL)
     assert r["bound_by"] == ("bandwidth" if bandwidth < flops else "flops")
     np.testing.assert_allclose(r["fraction_of_bound"], r["steps_per_s"] / r["bound_steps_per_s"],
@@ -83,7 +85,7 @@ PEAK_BANDWIDTH, PEAK_FLOPS = 2e10, 1e11
 
 def test_roofline_smoke_and_the_cost_per_step_does_not_depend_on_the_horizon(tmp_path):
     out = tmp_path / "roofline.json"
-    proc = run_benchmark("bench_sim.py", "--roofline", "--batches", 4, "--horizon", 1.0,
+    proc = run_benchmark("bench_sim.py", "--roofline", "--batches", 4, "--horizon", 1.28, "--devices", 1,
                          "--repeats", 1, "--baseline-count", 1, "--peak-bandwidth",
                          PEAK_BANDWIDTH, "--peak-flops", PEAK_FLOPS, "--json", out)
     assert proc.returncode == 0, proc.stdout + proc.stderr
@@ -92,18 +94,21 @@ def test_roofline_smoke_and_the_cost_per_step_does_not_depend_on_the_horizon(tmp
     assert report["roofline"]["peaks"]["bandwidth_bytes_per_s"] == PEAK_BANDWIDTH
     (row,) = report["results"]
     steps = report["config"]["control_steps"]
-    assert steps == 200
-    _check_point(row["forward_roofline"], 4, steps, row["forward_s"])
-    _check_point(row["grad_roofline"], 4, steps, row["grad_s"])
+    assert steps == 256  # 8 chunks of the sensor noise's 32 periods (simulate.NOISE_CHUNK)
+    devices = report["config"]["mesh_devices"]
+    _check_point(row["forward_roofline"], 4, steps, row["forward_s"], devices)
+    _check_point(row["grad_roofline"], 4, steps, row["grad_s"], devices)
+    # One loop over the chunks of the horizon (the simulation's "horizon" scope); the gradient
+    # has the forward and the backward pass.
     assert row["forward_roofline"]["control_loops"] == 1
-    assert row["grad_roofline"]["control_loops"] == 2  # the forward and the backward pass
+    assert row["grad_roofline"]["control_loops"] == 2
 
-    # The same workloads at 2 s, in process: the control loop's cost per step is the same.
+    # The same workloads at twice the horizon, in process: the control loop's cost per step is the same.
     from bench_sim import make_workloads
     from jaxslide.model.scenarios import ScenarioConfig, generate_scenarios
     from jaxslide.simulate import SimConfig
 
-    config, grad_config = SimConfig(horizon=2.0), SimConfig(horizon=2.0, remat=True)
+    config, grad_config = SimConfig(horizon=2.56), SimConfig(horizon=2.56, remat=True)
     fwd_params, grad_params, forward, gradient, _ = make_workloads(config, grad_config,
                                                                    "exact")
     scen = generate_scenarios(ScenarioConfig(count=4, seed=0))
@@ -112,14 +117,15 @@ def test_roofline_smoke_and_the_cost_per_step_does_not_depend_on_the_horizon(tmp
             ("forward", jax.jit(forward).lower(fwd_params, scen).compile()),
             ("grad", jax.jit(gradient).lower(grad_params.controller.sliding, grad_params,
                                              scen).compile())):
-        two = roofline.roofline(compiled, 4, 400, 1.0, peaks)
+        two = roofline.roofline(compiled, 4, 512, 1.0, peaks)
         one = row[f"{work}_roofline"]
         for name in ("flops", "transcendentals", "bytes accessed"):
             np.testing.assert_allclose(two["loop_per_step"][name], one["loop_per_step"][name],
                                        rtol=HORIZON_RTOL, err_msg=f"{work} {name}")
-        assert two["kernels_per_period"] == one["kernels_per_period"]
+        np.testing.assert_allclose(two["kernels_per_period"], one["kernels_per_period"],
+                                   rtol=HORIZON_RTOL)
         # XLA's own whole-call number counts the loop bodies once: far below the expansion.
-        assert two["xla_whole"]["flops"] < 0.5 * two["per_step"]["flops"] * 4 * 400
+        assert two["xla_whole"]["flops"] < 0.5 * two["per_step"]["flops"] * 4 * 512
 
 
 def test_device_peaks_by_kind_and_flags(monkeypatch):
