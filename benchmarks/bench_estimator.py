@@ -17,17 +17,25 @@ from ``qolo_bumper_lstm.tflite``; otherwise freshly initialised weights and no L
   vectors in all);
 - ``loop_*``: the closed-loop simulator (forward) with ``ideal`` and with ``lstm``
   estimation, scenario-control-steps/s: the estimator's cost inside a tuning run.
+  ``loop_lstm`` is the ``lstm`` stage as simulate runs it (the streaming step,
+  ``lstm.stream_step``); with ``--loop-window``, also ``loop_lstm_window``: the same program
+  with the stage in its window form (``estimators.LSTM_WINDOW``: the Flax model on the whole
+  (6, 6) window every period, what the stage was before the streaming step). The loop rows
+  are timed in turns (one call of each per round), so that a shared machine's load falls on
+  all of them alike.
 
     python benchmarks/bench_estimator.py --json benchmarks/results/bench_estimator_cpu.json
     python benchmarks/bench_estimator.py --quick --json /tmp/b.json   # smoke run
+    python benchmarks/bench_estimator.py --loop-only --loop-window  # loop rows, both forms
 
-Timing: median wall time over ``--repeats`` calls after a warm-up call, with
-``jax.block_until_ready``.
+Timing: median wall time over ``--repeats`` calls after a warm-up call (the loop rows:
+``--loop-repeats`` rounds), with ``jax.block_until_ready``.
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 import statistics
 import sys
@@ -83,7 +91,39 @@ def run(args) -> dict:
         weights = lstm.init_weights(jax.random.key(0))
     batches = QUICK_BATCHES if args.quick else tuple(args.batches)
     repeats = args.repeats
-    rows = []
+    rows, loop = [], []
+    svr_source, litert, numpy_row = None, None, None
+    if not args.loop_only:
+        svr_source, litert, numpy_row = _estimator_rows(args, weights, tflite_path, batches,
+                                                        rows)
+    if not args.no_loop:
+        loop = _loop_rows(args, weights)
+
+    # The baseline: LiteRT on the published model; where it cannot run (no reference folder
+    # or no ai-edge-litert, e.g. on the GPU machines), the robot runtime's NumPy forward.
+    baseline = litert if litert is not None else numpy_row
+    for r in rows:
+        r["speedup_vs_baseline_per_sample"] = baseline["us_per_sample"] / r["us_per_sample"]
+    return {
+        "benchmark": "jaxslide.estimation",
+        "unit": "microseconds per sample (one sample = one 6 x 6 window)",
+        "device": device_info(),
+        "versions": {**versions(), **_more_versions()},
+        "config": {"weights": source, "svr": svr_source, "repeats": repeats,
+                   "loop_repeats": args.loop_repeats, "batches": list(batches),
+                   "timing": "median wall time after 1 warm-up call, jax.block_until_ready; "
+                             "loop rows timed in turns"},
+        "results": rows,
+        "loop": loop,
+        "baseline": None if baseline is None else
+        {"name": baseline["name"], "us_per_sample": baseline["us_per_sample"]},
+        "paper_on_board_ms": {"lstm": 0.383, "svr": 10.63},
+    }
+
+
+def _estimator_rows(args, weights, tflite_path, batches, rows):
+    """The estimator-alone rows (appended to rows): (svr source, LiteRT row, NumPy row)."""
+    repeats = args.repeats
 
     predict = jax.jit(lstm.predict)
     for batch in batches:
@@ -137,40 +177,62 @@ def run(args) -> dict:
     rows.append(_row("svr_jax_single", 1, _median_seconds(
         lambda: svr_fn(model, raw1).block_until_ready(), repeats), f"{svr_source} ν-SVRs"))
 
-    loop = []
-    if not args.no_loop:
-        from jaxslide.model.scenarios import ScenarioConfig, generate_scenarios
-        from jaxslide.simulate import SimConfig, SimParams, simulate
-        n = 64 if args.quick else args.loop_batch
-        horizon = 0.5 if args.quick else 2.0
-        scenarios = generate_scenarios(ScenarioConfig(count=n, seed=0))
-        for name, est in (("ideal", None), ("lstm", weights)):
-            config = SimConfig(horizon=horizon, estimator=name)
-            params = SimParams(estimator=est)
-            t = _median_seconds(lambda: jax.block_until_ready(
-                simulate(params, scenarios, config).metrics.peak_force), max(1, repeats // 20))
-            steps = n * config.steps(params.controller.time_step)
-            loop.append({"name": f"loop_{name}", "batch": n, "horizon_s": horizon,
-                         "steps_per_s": steps / t, "seconds": t})
+    return svr_source, litert, numpy_row
 
-    # The baseline: LiteRT on the published model; where it cannot run (no reference folder
-    # or no ai-edge-litert, e.g. on the GPU machines), the robot runtime's NumPy forward.
-    baseline = litert if litert is not None else numpy_row
-    for r in rows:
-        r["speedup_vs_baseline_per_sample"] = baseline["us_per_sample"] / r["us_per_sample"]
-    return {
-        "benchmark": "jaxslide.estimation",
-        "unit": "microseconds per sample (one sample = one 6 x 6 window)",
-        "device": device_info(),
-        "versions": {**versions(), **_more_versions()},
-        "config": {"weights": source, "svr": svr_source, "repeats": repeats,
-                   "batches": list(batches),
-                   "timing": "median wall time after 1 warm-up call, jax.block_until_ready"},
-        "results": rows,
-        "loop": loop,
-        "baseline": {"name": baseline["name"], "us_per_sample": baseline["us_per_sample"]},
-        "paper_on_board_ms": {"lstm": 0.383, "svr": 10.63},
-    }
+
+def _window_lstm_simulate(params, scenarios, config):
+    """simulate's program with the ``lstm`` stage in its window form
+    (``estimators.LSTM_WINDOW``), compiled: a fresh jit traced while the registry holds the
+    window form (simulate's own jit cache holds the streaming form for the same config)."""
+    from jaxslide import simulate as simulation
+    from jaxslide.estimation import estimators
+    saved = estimators.ESTIMATORS["lstm"]
+    estimators.ESTIMATORS["lstm"] = estimators.LSTM_WINDOW
+    try:
+        return jax.jit(lambda p, s: simulation._simulate.__wrapped__(p, s, config)).lower(
+            params, scenarios).compile()
+    finally:
+        estimators.ESTIMATORS["lstm"] = saved
+
+
+def _loop_rows(args, weights):
+    """Closed-loop rows: ideal, lstm (streaming) and, with --loop-window, lstm_window,
+    timed in turns."""
+    from jaxslide.model.scenarios import ScenarioConfig, generate_scenarios
+    from jaxslide.simulate import SimConfig, SimParams, simulate
+    n = 64 if args.quick else args.loop_batch
+    horizon = 0.5 if args.quick else args.loop_horizon
+    scenarios = generate_scenarios(ScenarioConfig(count=n, seed=0))
+    runs = {}
+    stages = (("ideal", None), ("lstm", weights)) + (
+        (("lstm_window", weights),) if args.loop_window else ())
+    for name, est in stages:
+        config = SimConfig(horizon=horizon, estimator="lstm" if est is not None else name)
+        params = SimParams(estimator=est)
+        if name == "lstm_window":
+            compiled = _window_lstm_simulate(params, scenarios, config)
+            call = functools.partial(compiled, params, scenarios)
+        else:
+            call = functools.partial(simulate, params, scenarios, config)
+        runs[name] = (config, params, call)
+    times = {name: [] for name in runs}
+    for name, (_, _, call) in runs.items():  # warm-up (compilation)
+        jax.block_until_ready(call().metrics.peak_force)
+    for _ in range(args.loop_repeats):
+        for name, (_, _, call) in runs.items():
+            t0 = time.perf_counter()
+            jax.block_until_ready(call().metrics.peak_force)
+            times[name].append(time.perf_counter() - t0)
+    loop = []
+    for name, (config, params, _) in runs.items():
+        t = statistics.median(times[name])
+        steps = n * config.steps(params.controller.time_step)
+        loop.append({"name": f"loop_{name}", "batch": n, "horizon_s": horizon,
+                     "steps_per_s": steps / t, "seconds": t, "seconds_all": times[name]})
+    ideal = loop[0]["steps_per_s"]
+    for r in loop:
+        r["slowdown_vs_ideal"] = ideal / r["steps_per_s"]
+    return loop
 
 
 #: Support vectors of the published models (F_x, F_y, M_z).
@@ -206,20 +268,42 @@ def main(argv=None):
     parser.add_argument("--batches", type=int, nargs="+", default=list(DEFAULT_BATCHES))
     parser.add_argument("--repeats", type=int, default=200)
     parser.add_argument("--loop-batch", type=int, default=1024)
+    parser.add_argument("--loop-horizon", type=float, default=2.0,
+                        help="simulated time of the closed-loop rows [s]")
+    parser.add_argument("--loop-repeats", type=int, default=10,
+                        help="timed rounds of the closed-loop rows")
     parser.add_argument("--no-loop", action="store_true", help="skip the closed-loop rows")
+    parser.add_argument("--loop-window", action="store_true",
+                        help="also the closed loop with the lstm stage in its window form")
+    parser.add_argument("--loop-only", action="store_true",
+                        help="only the closed-loop rows (no estimator-alone rows)")
     args = parser.parse_args(argv)
+    for flag, value, low in (("--repeats", args.repeats, 1), ("--loop-batch", args.loop_batch, 1),
+                             ("--loop-repeats", args.loop_repeats, 1)):
+        if value < low:
+            parser.error(f"{flag} {value}: must be an integer >= {low}")
+    if not args.loop_horizon > 0:
+        parser.error(f"--loop-horizon {args.loop_horizon}: must be > 0 [s]")
+    if any(b < 1 for b in args.batches):
+        parser.error(f"--batches {args.batches}: every batch size must be >= 1")
+    if args.no_loop and (args.loop_only or args.loop_window):
+        parser.error("--no-loop with --loop-only or --loop-window: the loop rows are either "
+                     "skipped or run")
     if args.quick:
         args.repeats = min(args.repeats, 20)
+        args.loop_repeats = min(args.loop_repeats, 3)
     report = run(args)
     print(f"device: {report['device']}  weights: {report['config']['weights']}")
-    print(f"baseline: {report['baseline']['name']}")
+    if report["baseline"] is not None:
+        print(f"baseline: {report['baseline']['name']}")
     print(f"{'name':<20} {'batch':>6} {'us/sample':>11} {'samples/s':>12} {'vs base':>10}")
     for r in report["results"]:
         ratio = r.get("speedup_vs_baseline_per_sample")
         print(f"{r['name']:<20} {r['batch']:>6} {r['us_per_sample']:>11.3f} "
               f"{r['samples_per_s']:>12.4g} {'-' if ratio is None else f'{ratio:.3g}x':>10}")
     for r in report["loop"]:
-        print(f"{r['name']:<20} {r['batch']:>6} {r['steps_per_s']:>11.4g} steps/s (closed loop)")
+        print(f"{r['name']:<20} {r['batch']:>6} {r['steps_per_s']:>11.4g} steps/s (closed loop, "
+              f"{r['slowdown_vs_ideal']:.2f}x the time of ideal)")
     if args.json:
         write_json(args.json, report)
 

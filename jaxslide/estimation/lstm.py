@@ -14,10 +14,12 @@ units of a freshly trained model out of saturation at forces of hundreds of newt
 published model was trained on raw units: imported, both scales are 1 and the function is
 exactly the published one.
 
-Two interfaces: :func:`predict` on windows ``(..., 6, 6)`` or flattened ``(..., 36)`` (the
+Three interfaces: :func:`predict` on windows ``(..., 6, 6)`` or flattened ``(..., 36)`` (the
 published model's ``[1, 36]`` input), and :func:`push_sample` + :func:`predict` as a step
 function whose state is the window, carried through a simulation ``lax.scan`` exactly as the
-robot runtime fills its buffer (zeros before the first sample).
+robot runtime fills its buffer (zeros before the first sample); and the streaming step
+:func:`stream_init` + :func:`stream_step` that the simulation uses, the same function of the
+same window up to float rounding, at about half the cost (see :func:`stream_step`).
 
 Weights file (``.npz``, :func:`save_weights` / :func:`load_weights`), in the Keras layout
 that the paper's notebook produced, so that a lab can map its own model onto it:
@@ -42,6 +44,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
+from typing import NamedTuple
 
 import flax.linen as nn
 import jax
@@ -152,6 +155,148 @@ def lstm_step(weights: LSTMWeights, window, raw):
     """One estimator period: (window (6, 6), raw (6,)) → (new window, estimate (3,))."""
     window = push_sample(window, raw)
     return window, predict(weights, window)
+
+
+# ---------------------------------------------------------------------------------------
+# Streaming step (the simulation's estimator stage)
+
+
+class StreamState(NamedTuple):
+    """State of :func:`stream_step`: the window as its samples' input projections.
+
+    projection: (6, 48) z_k = (x_k / input_scale) @ W_in + b of the window's samples x_k,
+      oldest first, gates i, f, g, o (the Keras c gate is Flax's g); b is the cell's bias
+    """
+
+    projection: jnp.ndarray
+
+
+def fused_cell(params) -> tuple:
+    """The LSTM cell's eight Flax dense layers as one input kernel (6, 48), one recurrent
+    kernel (12, 48) and one bias (48,), gates i, f, g, o (the file's Keras layout)."""
+    cell = params["lstm"]
+    gates = [_FLAX_GATE[g] for g in GATES]
+    return (jnp.concatenate([cell["i" + g]["kernel"] for g in gates], 1),
+            jnp.concatenate([cell["h" + g]["kernel"] for g in gates], 1),
+            jnp.concatenate([cell["h" + g]["bias"] for g in gates], 0))
+
+
+def _project(weights: LSTMWeights, samples) -> jnp.ndarray:
+    """Input projections (..., 48) of raw samples (..., 6): (x / input_scale) @ W_in + b."""
+    kernel, _, bias = fused_cell(weights.params)
+    return (samples / weights.input_scale) @ kernel + bias
+
+
+def _column_activation(activations):
+    """Per-column constants that apply mixed activations (names of :data:`HEADS`, one per
+    column) in one pass over a row: y = tanh(z · inner) · outer + offset, where relu or
+    linear columns select max(z, 0) or z instead. sigmoid(z) = tanh(z / 2) / 2 + 1 / 2: one
+    vectorised tanh over all columns, where per-slice activations would each loop over a
+    row piece of 12 to 26 columns (XLA:CPU vectorises rows, not such pieces)."""
+    table = {"tanh": (1.0, 1.0, 0.0), "sigmoid": (0.5, 0.5, 0.5), "relu": (0.0, 0.0, 0.0),
+             None: (0.0, 0.0, 0.0)}
+    inner, outer, offset = (np.array(c) for c in zip(*(table[a] for a in activations)))
+    relu = np.array([a == "relu" for a in activations])
+    linear = np.array([a is None for a in activations])
+    return inner, outer, offset, relu, linear
+
+
+def _activate(z, columns):
+    """The activations of :func:`_column_activation` on z (..., columns)."""
+    inner, outer, offset, relu, linear = columns
+    y = jnp.tanh(z * inner.astype(z.dtype)) * outer.astype(z.dtype) + offset.astype(z.dtype)
+    if relu.any():
+        y = jnp.where(relu, jax.nn.relu(z), y)
+    if linear.any():
+        y = jnp.where(linear, z, y)
+    return y
+
+
+#: The cell's gate columns i, f, g, o: sigmoid, sigmoid, tanh, sigmoid.
+_GATE_COLUMNS = _column_activation(("sigmoid",) * 2 * UNITS + ("tanh",) * UNITS
+                                   + ("sigmoid",) * UNITS)
+
+
+def _cell(z, c=None):
+    """One LSTM step from the gate pre-activations z (..., 48) = x W_in + h W_h + b and the
+    cell state c (..., 12) (None: the window's first step, c = 0): (new c, new h)."""
+    a = _activate(z, _GATE_COLUMNS)
+    i, f, g, o = (a[..., k * UNITS:(k + 1) * UNITS] for k in range(4))
+    c = i * g if c is None else f * c + i * g
+    return c, o * jnp.tanh(c)
+
+
+def _head_levels():
+    """The heads as levels of one wide layer each: level 0 is every head's first layer (one
+    input, the hidden state: the kernels side by side); level k > 0 the k-th layers of the
+    heads that have one, as a block-diagonal kernel on the previous level's output columns
+    (a head that has ended keeps its output column there). Per level: (head, layer, rows,
+    columns) blocks, the level's output width and its columns' activations; and where each
+    head's output is: (level, column)."""
+    levels, rows, ends = [], {}, {}
+    for k in range(max(len(layers) for layers in HEADS.values())):
+        blocks, acts, width = [], [], 0
+        for head in OUTPUTS:
+            layers = HEADS[head]
+            if k >= len(layers):
+                continue
+            features, activation = layers[k]
+            r = (0, UNITS) if k == 0 else rows[head]
+            blocks.append((head, k, r, (width, width + features)))
+            rows[head] = (width, width + features)
+            if k == len(layers) - 1:
+                ends[head] = (k, width)
+            width += features
+            acts += [activation] * features
+        levels.append((blocks, width, _column_activation(acts)))
+    return levels, ends
+
+
+_HEAD_LEVELS, _HEAD_ENDS = _head_levels()
+
+
+def _heads(params, hidden) -> jnp.ndarray:
+    """The three heads on the final hidden state (..., 12) → (..., 3), one matmul per level
+    of :func:`_head_levels` (4 instead of 10; the zero blocks add exact zeros)."""
+    x, outputs = hidden, []
+    for blocks, width, columns in _HEAD_LEVELS:
+        kernel = jnp.zeros((x.shape[-1], width), params[blocks[0][0] + "_0"]["kernel"].dtype)
+        bias = []
+        for head, k, (r0, r1), (c0, c1) in blocks:
+            kernel = kernel.at[r0:r1, c0:c1].set(params[f"{head}_{k}"]["kernel"])
+            bias.append(params[f"{head}_{k}"]["bias"])
+        x = _activate(x @ kernel + jnp.concatenate(bias), columns)
+        outputs.append(x)
+    return jnp.stack([outputs[level][..., column] for level, column in
+                      (_HEAD_ENDS[head] for head in OUTPUTS)], -1)
+
+
+def stream_init(weights: LSTMWeights, dtype=jnp.float32) -> StreamState:
+    """State before the first sample: the projections of :func:`empty_window` (zeros), in
+    the dtype :func:`predict` computes that window in."""
+    return StreamState(projection=_project(weights, empty_window(dtype)))
+
+
+def stream_step(weights: LSTMWeights, state: StreamState, raw):
+    """One estimator period, streaming: (state, raw (6,)) → (new state, estimate (3,)).
+
+    The estimate is :func:`predict` on the window of the last six samples (that of
+    :func:`lstm_step` from the same samples) up to float rounding, computed with less work:
+    each sample's input projection is computed once, when it arrives, and shifts through
+    the state as the sample does through the window; the window's first step starts from
+    h = c = 0, so it needs no recurrent matmul; the four gates are one (12, 48) matmul and
+    each level of the heads one matmul (:func:`_heads`); each matmul's activations are one
+    pass over its output row, the sigmoids computed as tanh(x / 2) / 2 + 1 / 2
+    (:func:`_column_activation`).
+    """
+    z = state.projection
+    new = _project(weights, jnp.asarray(raw, z.dtype)).astype(z.dtype)
+    z = jnp.concatenate([z[1:], new[None]], 0)
+    _, recurrent, _ = fused_cell(weights.params)
+    c, h = _cell(z[0])
+    for k in range(1, WINDOW):  # 5 steps, unrolled
+        c, h = _cell(z[k] + h @ recurrent, c)
+    return StreamState(projection=z), _heads(weights.params, h) * weights.output_scale
 
 
 # ---------------------------------------------------------------------------------------
