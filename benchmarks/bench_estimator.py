@@ -17,16 +17,15 @@ from ``qolo_bumper_lstm.tflite``; otherwise freshly initialised weights and no L
   vectors in all);
 - ``loop_*``: the closed-loop simulator (forward) with ``ideal`` and with ``lstm``
   estimation, scenario-control-steps/s: the estimator's cost inside a tuning run.
-  ``loop_lstm`` is the ``lstm`` stage as simulate runs it (the streaming step,
-  ``lstm.stream_step``); with ``--loop-window``, also ``loop_lstm_window``: the same program
-  with the stage in its window form (``estimators.LSTM_WINDOW``: the Flax model on the whole
-  (6, 6) window every period, what the stage was before the streaming step). The loop rows
+  ``loop_lstm`` is the ``lstm`` stage as simulate runs it (``lstm.lstm_step_fused``); with
+  ``--loop-flax``, also ``loop_lstm_flax``: the same program with the stage running the Flax
+  model (``estimators.LSTM_FLAX``, what the stage ran before the fused form). The loop rows
   are timed in turns (one call of each per round), so that a shared machine's load falls on
   all of them alike.
 
     python benchmarks/bench_estimator.py --json benchmarks/results/bench_estimator_cpu.json
     python benchmarks/bench_estimator.py --quick --json /tmp/b.json   # smoke run
-    python benchmarks/bench_estimator.py --loop-only --loop-window  # loop rows, both forms
+    python benchmarks/bench_estimator.py --loop-only --loop-flax  # loop rows, both forms
 
 Timing: median wall time over ``--repeats`` calls after a warm-up call (the loop rows:
 ``--loop-repeats`` rounds), with ``jax.block_until_ready``.
@@ -180,14 +179,14 @@ def _estimator_rows(args, weights, tflite_path, batches, rows):
     return svr_source, litert, numpy_row
 
 
-def _window_lstm_simulate(params, scenarios, config):
-    """simulate's program with the ``lstm`` stage in its window form
-    (``estimators.LSTM_WINDOW``), compiled: a fresh jit traced while the registry holds the
-    window form (simulate's own jit cache holds the streaming form for the same config)."""
+def _flax_lstm_simulate(params, scenarios, config):
+    """simulate's program with the ``lstm`` stage running the Flax model
+    (``estimators.LSTM_FLAX``), compiled: a fresh jit traced while the registry holds that
+    form (simulate's own jit cache holds the fused form for the same config)."""
     from jaxslide import simulate as simulation
     from jaxslide.estimation import estimators
     saved = estimators.ESTIMATORS["lstm"]
-    estimators.ESTIMATORS["lstm"] = estimators.LSTM_WINDOW
+    estimators.ESTIMATORS["lstm"] = estimators.LSTM_FLAX
     try:
         return jax.jit(lambda p, s: simulation._simulate.__wrapped__(p, s, config)).lower(
             params, scenarios).compile()
@@ -196,8 +195,8 @@ def _window_lstm_simulate(params, scenarios, config):
 
 
 def _loop_rows(args, weights):
-    """Closed-loop rows: ideal, lstm (streaming) and, with --loop-window, lstm_window,
-    timed in turns."""
+    """Closed-loop rows: ideal, lstm (fused) and, with --loop-flax, lstm_flax, timed in
+    turns."""
     from jaxslide.model.scenarios import ScenarioConfig, generate_scenarios
     from jaxslide.simulate import SimConfig, SimParams, simulate
     n = 64 if args.quick else args.loop_batch
@@ -205,12 +204,12 @@ def _loop_rows(args, weights):
     scenarios = generate_scenarios(ScenarioConfig(count=n, seed=0))
     runs = {}
     stages = (("ideal", None), ("lstm", weights)) + (
-        (("lstm_window", weights),) if args.loop_window else ())
+        (("lstm_flax", weights),) if args.loop_flax else ())
     for name, est in stages:
         config = SimConfig(horizon=horizon, estimator="lstm" if est is not None else name)
         params = SimParams(estimator=est)
-        if name == "lstm_window":
-            compiled = _window_lstm_simulate(params, scenarios, config)
+        if name == "lstm_flax":
+            compiled = _flax_lstm_simulate(params, scenarios, config)
             call = functools.partial(compiled, params, scenarios)
         else:
             call = functools.partial(simulate, params, scenarios, config)
@@ -273,8 +272,8 @@ def main(argv=None):
     parser.add_argument("--loop-repeats", type=int, default=10,
                         help="timed rounds of the closed-loop rows")
     parser.add_argument("--no-loop", action="store_true", help="skip the closed-loop rows")
-    parser.add_argument("--loop-window", action="store_true",
-                        help="also the closed loop with the lstm stage in its window form")
+    parser.add_argument("--loop-flax", action="store_true",
+                        help="also the closed loop with the lstm stage running the Flax model")
     parser.add_argument("--loop-only", action="store_true",
                         help="only the closed-loop rows (no estimator-alone rows)")
     args = parser.parse_args(argv)
@@ -286,8 +285,8 @@ def main(argv=None):
         parser.error(f"--loop-horizon {args.loop_horizon}: must be > 0 [s]")
     if any(b < 1 for b in args.batches):
         parser.error(f"--batches {args.batches}: every batch size must be >= 1")
-    if args.no_loop and (args.loop_only or args.loop_window):
-        parser.error("--no-loop with --loop-only or --loop-window: the loop rows are either "
+    if args.no_loop and (args.loop_only or args.loop_flax):
+        parser.error("--no-loop with --loop-only or --loop-flax: the loop rows are either "
                      "skipped or run")
     if args.quick:
         args.repeats = min(args.repeats, 20)

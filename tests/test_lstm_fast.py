@@ -1,7 +1,7 @@
-"""The streaming LSTM step (lstm.stream_step, the simulation's ``lstm`` stage) against the
-window form (lstm.lstm_step / lstm.predict, the Flax model on the whole window): on random
-sample sequences, in the closed loop (metrics) and through it (gradients w.r.t. a gain and
-the weights), in float32 and float64."""
+"""The fused LSTM forward (lstm.predict_fused / lstm_step_fused, the simulation's ``lstm``
+stage) against the Flax model (lstm.predict / lstm_step): on random windows and sample
+sequences, in the closed loop (metrics) and through it (gradients w.r.t. a gain and the
+weights), in float32 and float64."""
 
 import contextlib
 import dataclasses
@@ -17,12 +17,12 @@ from jaxslide import simulate as simulation
 from jaxslide.estimation import estimators, lstm
 from jaxslide.simulate import SimConfig, SimParams, simulate
 
-#: Streaming against window estimates, relative to max(|window estimate|, 1): float32 (the
-#: sums run in another order and the sigmoids are computed through tanh) and float64.
-STREAM_TOLERANCE = {"float32": 3e-5, "float64": 1e-12}
-#: Closed-loop metrics and their gradients, streaming against window form, relative to
-#: max(|window|, 1) (float32: the estimators' rounding differences feed back through the
-#: controller for the whole horizon).
+#: Fused against Flax estimates, relative to max(|Flax estimate|, 1): float32 (the sums run
+#: in another order and the sigmoids are computed through tanh) and float64.
+FUSED_TOLERANCE = {"float32": 3e-5, "float64": 1e-12}
+#: Closed-loop metrics and their gradients, fused against Flax, relative to max(|Flax|, 1)
+#: (float32: the estimators' rounding differences feed back through the controller for the
+#: whole horizon).
 LOOP_TOLERANCE = {"float32": 1e-4, "float64": 1e-9}
 HORIZON = 0.8
 
@@ -49,12 +49,12 @@ def _as(tree, dtype):
 
 
 @contextlib.contextmanager
-def _window_stage():
-    """The ``lstm`` stage in its window form while the context is open: what the code before
-    the streaming step ran (functions must be traced inside; simulate's own jit cache holds
-    the streaming form for the same config, so the window form runs in a fresh jit)."""
+def _flax_stage():
+    """The ``lstm`` stage running the Flax model while the context is open: what the code
+    before the fused form ran (functions must be traced inside; simulate's own jit cache
+    holds the fused form for the same config, so the Flax form runs in a fresh jit)."""
     saved = estimators.ESTIMATORS["lstm"]
-    estimators.ESTIMATORS["lstm"] = estimators.LSTM_WINDOW
+    estimators.ESTIMATORS["lstm"] = estimators.LSTM_FLAX
     try:
         yield
     finally:
@@ -67,51 +67,59 @@ def _relative(new, old):
 
 
 @pytest.mark.parametrize("dtype", ["float32", "float64"])
-def test_stream_step_equals_window_step_on_random_samples(dtype, rng):
-    """20 periods of 128 random sample sequences (zero start, partial windows and full
-    sliding windows), the two step functions in lax.scan; the last estimate is also
-    lstm.predict on the last six samples."""
+def test_fused_equals_flax_on_random_windows_and_sequences(dtype, rng):
+    """predict_fused against predict on 2,000 random windows (every scale, and the
+    flattened (..., 36) input), and lstm_step_fused against lstm_step in lax.scan over 20
+    periods of 128 random sample sequences (zero start, partial and full windows)."""
     with jax.enable_x64(dtype == "float64"):
         w = _as(_weights(), dtype)
         scale = np.array([100, 100, 10, 10, 10, 20.0])
-        samples = jnp.asarray(rng.normal(size=(20, 128, 6)) * scale
-                              * rng.choice([0.01, 0.3, 1, 3], (1, 128, 1)), dtype)
-
-        def run(step, state):
-            return jax.vmap(lambda s: jax.lax.scan(lambda c, r: step(w, c, r), state, s)[1],
-                            in_axes=1, out_axes=1)(samples)
-
-        window = jax.jit(lambda: run(lstm.lstm_step, lstm.empty_window(dtype)))()
-        stream = jax.jit(lambda: run(lstm.stream_step, lstm.stream_init(w, dtype)))()
-        assert stream.dtype == window.dtype == jnp.dtype(dtype)
-        assert _relative(stream, window) < STREAM_TOLERANCE[dtype]
-        predict = jax.jit(lstm.predict)  # one compiled program (op by op: one per operation)
-        last = predict(w, jnp.moveaxis(samples[-6:], 0, 1))
-        assert _relative(stream[-1], last) < STREAM_TOLERANCE[dtype]
-        # The comparison can fail: the window form with its forget and output gates swapped.
+        windows = jnp.asarray(rng.normal(size=(2000, 6, 6)) * scale
+                              * rng.choice([0.01, 0.3, 1, 3, 10], (2000, 1, 1)), dtype)
+        predict, fused = jax.jit(lstm.predict), jax.jit(lstm.predict_fused)
+        flax_out, fused_out = predict(w, windows), fused(w, windows)
+        assert fused_out.dtype == flax_out.dtype == jnp.dtype(dtype)
+        assert _relative(fused_out, flax_out) < FUSED_TOLERANCE[dtype]
+        np.testing.assert_array_equal(np.asarray(fused(w, windows.reshape(-1, 36))),
+                                      np.asarray(fused_out))
+        # The comparison can fail: the Flax model with its forget and output gates swapped.
         cell = w.params["lstm"]
         swapped = w.replace(params={**w.params, "lstm": {
             **cell, "if": cell["io"], "io": cell["if"], "hf": cell["ho"], "ho": cell["hf"]}})
-        assert _relative(stream[-1], predict(swapped, jnp.moveaxis(samples[-6:], 0, 1))
-                         ) > 100 * STREAM_TOLERANCE["float32"]
+        assert _relative(fused_out, predict(swapped, windows)) > 100 * FUSED_TOLERANCE["float32"]
+
+        samples = jnp.asarray(rng.normal(size=(20, 128, 6)) * scale
+                              * rng.choice([0.01, 0.3, 1, 3], (1, 128, 1)), dtype)
+
+        def run(step):
+            return jax.vmap(lambda s: jax.lax.scan(lambda c, r: step(w, c, r),
+                                                   lstm.empty_window(dtype), s)[1],
+                            in_axes=1, out_axes=1)(samples)
+
+        flax_seq = jax.jit(lambda: run(lstm.lstm_step))()
+        fused_seq = jax.jit(lambda: run(lstm.lstm_step_fused))()
+        assert fused_seq.dtype == jnp.dtype(dtype)
+        assert _relative(fused_seq, flax_seq) < FUSED_TOLERANCE[dtype]
 
 
-def test_stream_state_and_fused_cell_layout():
-    """The state before any sample is the cell bias in every slot (zero samples), and the
-    fused kernels are the weights file's Keras layout."""
+def test_fused_cell_is_the_file_layout():
+    """The fused kernels are the weights file's Keras layout, gates i, f, c (g), o."""
     w = _weights()
-    state = lstm.stream_init(w)
     arrays = lstm.to_arrays(w)
-    np.testing.assert_array_equal(np.asarray(state.projection),
-                                  np.broadcast_to(arrays["lstm/bias"], (6, 48)))
     for got, key in zip(lstm.fused_cell(w.params),
                         ("lstm/kernel", "lstm/recurrent_kernel", "lstm/bias")):
         np.testing.assert_array_equal(np.asarray(got), arrays[key])
 
 
+def test_fused_shape_errors():
+    w = _weights()
+    with pytest.raises(ValueError, match=r"window: expected shape \(\.\.\., 6, 6\)"):
+        lstm.predict_fused(w, jnp.zeros((4, 5, 6)))
+
+
 @pytest.mark.parametrize("dtype", ["float32", "float64"])
-def test_closed_loop_metrics_and_gradients_equal_window_form(dtype):
-    """simulate with the streaming stage against the window form: every metric, and
+def test_closed_loop_metrics_and_gradients_equal_flax_form(dtype):
+    """simulate with the fused stage against the Flax form: every metric, and
     d(loss)/d(force limit) and d(loss)/d(estimator weights) through the loop (weights in the
     test's dtype)."""
     with jax.enable_x64(dtype == "float64"):
@@ -128,14 +136,14 @@ def test_closed_loop_metrics_and_gradients_equal_window_form(dtype):
             m = run(p, scenarios, config).metrics
             return jnp.mean(m.impulse_above_quasi_static + m.peak_force), m
 
-        def window_run(p, s, c):
+        def flax_run(p, s, c):
             return simulation._simulate_on_device(p, s, c)
 
         limit = jnp.asarray(45.0, dtype)
         grad = functools.partial(jax.value_and_grad, argnums=(0, 1), has_aux=True)
         (_, new), g_new = jax.jit(grad(functools.partial(loss, simulate)))(weights, limit)
-        with _window_stage():
-            (_, old), g_old = jax.jit(grad(functools.partial(loss, window_run)))(weights, limit)
+        with _flax_stage():
+            (_, old), g_old = jax.jit(grad(functools.partial(loss, flax_run)))(weights, limit)
 
         assert np.max(np.asarray(new.peak_force)) > 30.0  # in contact: the estimator matters
         for field in dataclasses.fields(new):

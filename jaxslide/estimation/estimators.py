@@ -12,10 +12,9 @@ output is the (3,) estimate (F_xS, F_yS, M_zS) the controller uses. ``weights`` 
   noise (no estimator removes that): what a perfect learned estimator gives. No weights.
 - ``raw``: the sensor's own (F_x, F_y, M_z), uncorrected: what the controller sees without a
   learned estimator (the bypass and the lag of SPEC §6 included). No weights.
-- ``lstm``: the paper's LSTM over the last 6 samples (:mod:`jaxslide.estimation.lstm`), run
-  as its streaming step (:func:`~jaxslide.estimation.lstm.stream_step`): the state is the
-  window of zeros before the first sample, as on the robot, held as its samples' (6, 48)
-  input projections (each sample is projected once, not once per window). Weights:
+- ``lstm``: the paper's LSTM over the last 6 samples (:mod:`jaxslide.estimation.lstm`, in
+  its fused form :func:`~jaxslide.estimation.lstm.lstm_step_fused`); the state is the (6, 6)
+  window, zeros before the first sample as on the robot. Weights:
   :class:`~jaxslide.estimation.lstm.LSTMWeights` (trained or imported from the published
   TFLite model).
 - ``svr``: the three ν-SVRs on the current sample (:mod:`jaxslide.estimation.svr`). Weights:
@@ -51,28 +50,24 @@ def _raw_step(weights, state, raw, truth, noise):
 
 
 def _lstm_init(weights):
-    return lstm.stream_init(weights, jnp.result_type(float))
-
-
-def _lstm_step(weights, state, raw, truth, noise):
-    state, estimate = lstm.stream_step(weights, state, raw)
-    return state, estimate.astype(raw.dtype)
-
-
-def _lstm_window_init(weights):
     return lstm.empty_window(jnp.result_type(float))
 
 
-def _lstm_window_step(weights, window, raw, truth, noise):
+def _lstm_step(weights, window, raw, truth, noise):
+    window, estimate = lstm.lstm_step_fused(weights, window, raw)
+    return window, estimate.astype(raw.dtype)
+
+
+def _lstm_flax_step(weights, window, raw, truth, noise):
     window, estimate = lstm.lstm_step(weights, window, raw)
     return window, estimate.astype(raw.dtype)
 
 
-#: ``lstm`` in its window form: the (6, 6) window as the state and the Flax model
-#: (:func:`~jaxslide.estimation.lstm.lstm_step`) on the whole window every period. Not a
-#: registered stage: the reference that the streaming ``lstm`` stage is checked against
-#: (tests/test_lstm_fast.py) and timed against (benchmarks/bench_estimator.py).
-LSTM_WINDOW = Estimator(_lstm_window_init, _lstm_window_step, lstm.LSTMWeights)
+#: ``lstm`` with the Flax model (:func:`~jaxslide.estimation.lstm.lstm_step`) instead of its
+#: fused form; the same state. Not a registered stage: the reference that the ``lstm`` stage
+#: is checked against (tests/test_lstm_fast.py) and timed against
+#: (benchmarks/bench_estimator.py).
+LSTM_FLAX = Estimator(_lstm_init, _lstm_flax_step, lstm.LSTMWeights)
 
 
 def _svr_step(weights, state, raw, truth, noise):

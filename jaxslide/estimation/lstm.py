@@ -17,9 +17,9 @@ exactly the published one.
 Three interfaces: :func:`predict` on windows ``(..., 6, 6)`` or flattened ``(..., 36)`` (the
 published model's ``[1, 36]`` input), and :func:`push_sample` + :func:`predict` as a step
 function whose state is the window, carried through a simulation ``lax.scan`` exactly as the
-robot runtime fills its buffer (zeros before the first sample); and the streaming step
-:func:`stream_init` + :func:`stream_step` that the simulation uses, the same function of the
-same window up to float rounding, at about half the cost (see :func:`stream_step`).
+robot runtime fills its buffer (zeros before the first sample); and their fused forms
+:func:`predict_fused` and :func:`lstm_step_fused` (what the simulation runs), the same
+function up to float rounding at about half the cost (see :func:`predict_fused`).
 
 Weights file (``.npz``, :func:`save_weights` / :func:`load_weights`), in the Keras layout
 that the paper's notebook produced, so that a lab can map its own model onto it:
@@ -44,7 +44,6 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import NamedTuple
 
 import flax.linen as nn
 import jax
@@ -131,14 +130,19 @@ def predict(weights: LSTMWeights, window) -> jnp.ndarray:
 
     window: (..., 6, 6) the last 6 raw samples, oldest first, or the flattened (..., 36).
     """
+    x = _as_window(window) / weights.input_scale
+    return MODEL.apply({"params": weights.params}, x) * weights.output_scale
+
+
+def _as_window(window) -> jnp.ndarray:
+    """(..., 6, 6) windows from (..., 6, 6) or the flattened (..., 36); a clear error else."""
     window = jnp.asarray(window)
     if window.shape[-1] == WINDOW * CHANNELS:
         window = window.reshape(window.shape[:-1] + (WINDOW, CHANNELS))
     if window.shape[-2:] != (WINDOW, CHANNELS):
         raise ValueError(f"window: expected shape (..., {WINDOW}, {CHANNELS}) or "
                          f"(..., {WINDOW * CHANNELS}), got {window.shape}")
-    x = window / weights.input_scale
-    return MODEL.apply({"params": weights.params}, x) * weights.output_scale
+    return window
 
 
 def empty_window(dtype=jnp.float32) -> jnp.ndarray:
@@ -158,17 +162,7 @@ def lstm_step(weights: LSTMWeights, window, raw):
 
 
 # ---------------------------------------------------------------------------------------
-# Streaming step (the simulation's estimator stage)
-
-
-class StreamState(NamedTuple):
-    """State of :func:`stream_step`: the window as its samples' input projections.
-
-    projection: (6, 48) z_k = (x_k / input_scale) @ W_in + b of the window's samples x_k,
-      oldest first, gates i, f, g, o (the Keras c gate is Flax's g); b is the cell's bias
-    """
-
-    projection: jnp.ndarray
+# Fused forward (the simulation's estimator stage)
 
 
 def fused_cell(params) -> tuple:
@@ -182,7 +176,8 @@ def fused_cell(params) -> tuple:
 
 
 def _project(weights: LSTMWeights, samples) -> jnp.ndarray:
-    """Input projections (..., 48) of raw samples (..., 6): (x / input_scale) @ W_in + b."""
+    """Input projections (..., 48) of raw samples (..., 6): (x / input_scale) @ W_in + b
+    (for a window (..., 6, 6), all six samples in one matmul)."""
     kernel, _, bias = fused_cell(weights.params)
     return (samples / weights.input_scale) @ kernel + bias
 
@@ -271,33 +266,28 @@ def _heads(params, hidden) -> jnp.ndarray:
                       (_HEAD_ENDS[head] for head in OUTPUTS)], -1)
 
 
-def stream_init(weights: LSTMWeights, dtype=jnp.float32) -> StreamState:
-    """State before the first sample: the projections of :func:`empty_window` (zeros), in
-    the dtype :func:`predict` computes that window in."""
-    return StreamState(projection=_project(weights, empty_window(dtype)))
+def predict_fused(weights: LSTMWeights, window) -> jnp.ndarray:
+    """:func:`predict` on windows (..., 6, 6) up to float rounding, in fewer and wider
+    operations: the six samples' input projections in one matmul, the four gates in one
+    (12, 48) matmul, no recurrent matmul in the first step (h = c = 0), the heads in one
+    matmul per level (:func:`_heads`), and each matmul's activations in one pass over its
+    output row with the sigmoids as tanh(x / 2) / 2 + 1 / 2 (:func:`_column_activation`).
 
-
-def stream_step(weights: LSTMWeights, state: StreamState, raw):
-    """One estimator period, streaming: (state, raw (6,)) → (new state, estimate (3,)).
-
-    The estimate is :func:`predict` on the window of the last six samples (that of
-    :func:`lstm_step` from the same samples) up to float rounding, computed with less work:
-    each sample's input projection is computed once, when it arrives, and shifts through
-    the state as the sample does through the window; the window's first step starts from
-    h = c = 0, so it needs no recurrent matmul; the four gates are one (12, 48) matmul and
-    each level of the heads one matmul (:func:`_heads`); each matmul's activations are one
-    pass over its output row, the sigmoids computed as tanh(x / 2) / 2 + 1 / 2
-    (:func:`_column_activation`).
+    window: (..., 6, 6) the last 6 raw samples, oldest first, or the flattened (..., 36).
     """
-    z = state.projection
-    new = _project(weights, jnp.asarray(raw, z.dtype)).astype(z.dtype)
-    z = jnp.concatenate([z[1:], new[None]], 0)
+    z = _project(weights, _as_window(window))
     _, recurrent, _ = fused_cell(weights.params)
-    c, h = _cell(z[0])
+    c, h = _cell(z[..., 0, :])
     for k in range(1, WINDOW):  # 5 steps, unrolled
-        c, h = _cell(z[k] + h @ recurrent, c)
-    return StreamState(projection=z), _heads(weights.params, h) * weights.output_scale
+        c, h = _cell(z[..., k, :] + h @ recurrent, c)
+    return _heads(weights.params, h) * weights.output_scale
 
+
+def lstm_step_fused(weights: LSTMWeights, window, raw):
+    """:func:`lstm_step` with :func:`predict_fused`: (window (6, 6), raw (6,)) → (new
+    window, estimate (3,))."""
+    window = push_sample(window, raw)
+    return window, predict_fused(weights, window)
 
 # ---------------------------------------------------------------------------------------
 # Weights file
