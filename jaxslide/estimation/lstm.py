@@ -14,10 +14,12 @@ units of a freshly trained model out of saturation at forces of hundreds of newt
 published model was trained on raw units: imported, both scales are 1 and the function is
 exactly the published one.
 
-Two interfaces: :func:`predict` on windows ``(..., 6, 6)`` or flattened ``(..., 36)`` (the
+Three interfaces: :func:`predict` on windows ``(..., 6, 6)`` or flattened ``(..., 36)`` (the
 published model's ``[1, 36]`` input), and :func:`push_sample` + :func:`predict` as a step
 function whose state is the window, carried through a simulation ``lax.scan`` exactly as the
-robot runtime fills its buffer (zeros before the first sample).
+robot runtime fills its buffer (zeros before the first sample); and their fused forms
+:func:`predict_fused` and :func:`lstm_step_fused` (what the simulation runs), the same
+function up to float rounding at about half the cost (see :func:`predict_fused`).
 
 Weights file (``.npz``, :func:`save_weights` / :func:`load_weights`), in the Keras layout
 that the paper's notebook produced, so that a lab can map its own model onto it:
@@ -128,14 +130,19 @@ def predict(weights: LSTMWeights, window) -> jnp.ndarray:
 
     window: (..., 6, 6) the last 6 raw samples, oldest first, or the flattened (..., 36).
     """
+    x = _as_window(window) / weights.input_scale
+    return MODEL.apply({"params": weights.params}, x) * weights.output_scale
+
+
+def _as_window(window) -> jnp.ndarray:
+    """(..., 6, 6) windows from (..., 6, 6) or the flattened (..., 36); a clear error else."""
     window = jnp.asarray(window)
     if window.shape[-1] == WINDOW * CHANNELS:
         window = window.reshape(window.shape[:-1] + (WINDOW, CHANNELS))
     if window.shape[-2:] != (WINDOW, CHANNELS):
         raise ValueError(f"window: expected shape (..., {WINDOW}, {CHANNELS}) or "
                          f"(..., {WINDOW * CHANNELS}), got {window.shape}")
-    x = window / weights.input_scale
-    return MODEL.apply({"params": weights.params}, x) * weights.output_scale
+    return window
 
 
 def empty_window(dtype=jnp.float32) -> jnp.ndarray:
@@ -153,6 +160,134 @@ def lstm_step(weights: LSTMWeights, window, raw):
     window = push_sample(window, raw)
     return window, predict(weights, window)
 
+
+# ---------------------------------------------------------------------------------------
+# Fused forward (the simulation's estimator stage)
+
+
+def fused_cell(params) -> tuple:
+    """The LSTM cell's eight Flax dense layers as one input kernel (6, 48), one recurrent
+    kernel (12, 48) and one bias (48,), gates i, f, g, o (the file's Keras layout)."""
+    cell = params["lstm"]
+    gates = [_FLAX_GATE[g] for g in GATES]
+    return (jnp.concatenate([cell["i" + g]["kernel"] for g in gates], 1),
+            jnp.concatenate([cell["h" + g]["kernel"] for g in gates], 1),
+            jnp.concatenate([cell["h" + g]["bias"] for g in gates], 0))
+
+
+def _project(weights: LSTMWeights, samples) -> jnp.ndarray:
+    """Input projections (..., 48) of raw samples (..., 6): (x / input_scale) @ W_in + b
+    (for a window (..., 6, 6), all six samples in one matmul)."""
+    kernel, _, bias = fused_cell(weights.params)
+    return (samples / weights.input_scale) @ kernel + bias
+
+
+def _column_activation(activations):
+    """Per-column constants that apply mixed activations (names of :data:`HEADS`, one per
+    column) in one pass over a row: y = tanh(z · inner) · outer + offset, where relu or
+    linear columns select max(z, 0) or z instead. sigmoid(z) = tanh(z / 2) / 2 + 1 / 2: one
+    vectorised tanh over all columns, where per-slice activations would each loop over a
+    row piece of 12 to 26 columns (XLA:CPU vectorises rows, not such pieces)."""
+    table = {"tanh": (1.0, 1.0, 0.0), "sigmoid": (0.5, 0.5, 0.5), "relu": (0.0, 0.0, 0.0),
+             None: (0.0, 0.0, 0.0)}
+    inner, outer, offset = (np.array(c) for c in zip(*(table[a] for a in activations)))
+    relu = np.array([a == "relu" for a in activations])
+    linear = np.array([a is None for a in activations])
+    return inner, outer, offset, relu, linear
+
+
+def _activate(z, columns):
+    """The activations of :func:`_column_activation` on z (..., columns)."""
+    inner, outer, offset, relu, linear = columns
+    y = jnp.tanh(z * inner.astype(z.dtype)) * outer.astype(z.dtype) + offset.astype(z.dtype)
+    if relu.any():
+        y = jnp.where(relu, jax.nn.relu(z), y)
+    if linear.any():
+        y = jnp.where(linear, z, y)
+    return y
+
+
+#: The cell's gate columns i, f, g, o: sigmoid, sigmoid, tanh, sigmoid.
+_GATE_COLUMNS = _column_activation(("sigmoid",) * 2 * UNITS + ("tanh",) * UNITS
+                                   + ("sigmoid",) * UNITS)
+
+
+def _cell(z, c=None):
+    """One LSTM step from the gate pre-activations z (..., 48) = x W_in + h W_h + b and the
+    cell state c (..., 12) (None: the window's first step, c = 0): (new c, new h)."""
+    a = _activate(z, _GATE_COLUMNS)
+    i, f, g, o = (a[..., k * UNITS:(k + 1) * UNITS] for k in range(4))
+    c = i * g if c is None else f * c + i * g
+    return c, o * jnp.tanh(c)
+
+
+def _head_levels():
+    """The heads as levels of one wide layer each: level 0 is every head's first layer (one
+    input, the hidden state: the kernels side by side); level k > 0 the k-th layers of the
+    heads that have one, as a block-diagonal kernel on the previous level's output columns
+    (a head that has ended keeps its output column there). Per level: (head, layer, rows,
+    columns) blocks, the level's output width and its columns' activations; and where each
+    head's output is: (level, column)."""
+    levels, rows, ends = [], {}, {}
+    for k in range(max(len(layers) for layers in HEADS.values())):
+        blocks, acts, width = [], [], 0
+        for head in OUTPUTS:
+            layers = HEADS[head]
+            if k >= len(layers):
+                continue
+            features, activation = layers[k]
+            r = (0, UNITS) if k == 0 else rows[head]
+            blocks.append((head, k, r, (width, width + features)))
+            rows[head] = (width, width + features)
+            if k == len(layers) - 1:
+                ends[head] = (k, width)
+            width += features
+            acts += [activation] * features
+        levels.append((blocks, width, _column_activation(acts)))
+    return levels, ends
+
+
+_HEAD_LEVELS, _HEAD_ENDS = _head_levels()
+
+
+def _heads(params, hidden) -> jnp.ndarray:
+    """The three heads on the final hidden state (..., 12) → (..., 3), one matmul per level
+    of :func:`_head_levels` (4 instead of 10; the zero blocks add exact zeros)."""
+    x, outputs = hidden, []
+    for blocks, width, columns in _HEAD_LEVELS:
+        kernel = jnp.zeros((x.shape[-1], width), params[blocks[0][0] + "_0"]["kernel"].dtype)
+        bias = []
+        for head, k, (r0, r1), (c0, c1) in blocks:
+            kernel = kernel.at[r0:r1, c0:c1].set(params[f"{head}_{k}"]["kernel"])
+            bias.append(params[f"{head}_{k}"]["bias"])
+        x = _activate(x @ kernel + jnp.concatenate(bias), columns)
+        outputs.append(x)
+    return jnp.stack([outputs[level][..., column] for level, column in
+                      (_HEAD_ENDS[head] for head in OUTPUTS)], -1)
+
+
+def predict_fused(weights: LSTMWeights, window) -> jnp.ndarray:
+    """:func:`predict` on windows (..., 6, 6) up to float rounding, in fewer and wider
+    operations: the six samples' input projections in one matmul, the four gates in one
+    (12, 48) matmul, no recurrent matmul in the first step (h = c = 0), the heads in one
+    matmul per level (:func:`_heads`), and each matmul's activations in one pass over its
+    output row with the sigmoids as tanh(x / 2) / 2 + 1 / 2 (:func:`_column_activation`).
+
+    window: (..., 6, 6) the last 6 raw samples, oldest first, or the flattened (..., 36).
+    """
+    z = _project(weights, _as_window(window))
+    _, recurrent, _ = fused_cell(weights.params)
+    c, h = _cell(z[..., 0, :])
+    for k in range(1, WINDOW):  # 5 steps, unrolled
+        c, h = _cell(z[..., k, :] + h @ recurrent, c)
+    return _heads(weights.params, h) * weights.output_scale
+
+
+def lstm_step_fused(weights: LSTMWeights, window, raw):
+    """:func:`lstm_step` with :func:`predict_fused`: (window (6, 6), raw (6,)) → (new
+    window, estimate (3,))."""
+    window = push_sample(window, raw)
+    return window, predict_fused(weights, window)
 
 # ---------------------------------------------------------------------------------------
 # Weights file
