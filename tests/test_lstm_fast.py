@@ -140,6 +140,17 @@ def test_closed_loop_metrics_and_gradients_equal_flax_form(dtype):
             return simulation._simulate_on_device(p, s, c)
 
         limit = jnp.asarray(45.0, dtype)
+        if dtype == "float32":
+            # The metrics only: the gradients' programs are the float64 case's, checked there
+            # at the tighter tolerance (each gradient compile costs ~25 s on the 2-core CI).
+            _, new = jax.jit(functools.partial(loss, simulate))(weights, limit)
+            with _flax_stage():
+                _, old = jax.jit(functools.partial(loss, flax_run))(weights, limit)
+            assert np.max(np.asarray(new.peak_force)) > 30.0
+            for field in dataclasses.fields(new):
+                a, b = getattr(new, field.name), getattr(old, field.name)
+                assert _relative(a, b) < LOOP_TOLERANCE[dtype], (field.name, _relative(a, b))
+            return
         grad = functools.partial(jax.value_and_grad, argnums=(0, 1), has_aux=True)
         (_, new), g_new = jax.jit(grad(functools.partial(loss, simulate)))(weights, limit)
         with _flax_stage():
