@@ -15,8 +15,12 @@ $(STAMP): pyproject.toml deploy/pyproject.toml
 demo: $(STAMP)
 	$(BIN)/jaxslide tune --config configs/tune.toml --out results/tune
 
+# Two pytest-xdist workers: most of the suite's time is XLA compiles, each single-threaded, so
+# two processes keep both cores of the CI machine busy. --dist loadfile keeps each test file on
+# one worker, so a module-scoped fixture (the 2-device subprocess of test_sharding, a tuning
+# run) runs once; the files are small enough against the whole for the two to stay balanced.
 test: $(STAMP)
-	$(BIN)/python -m pytest -q --durations=25
+	$(BIN)/python -m pytest -q -n 2 --dist loadfile --durations=25
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_sim.py --json results/bench_sim.json

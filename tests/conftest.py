@@ -3,7 +3,8 @@
 Many tests compile the same programs (each ``tune`` run, each command-line call, each
 subprocess builds its jitted functions anew): XLA's persistent compilation cache, in a
 temporary folder of this test run (set before JAX starts, so the subprocesses the tests
-start inherit it), compiles each of them once. The folder is removed when the run ends, so
+start inherit it, as do pytest-xdist's workers: conftest is loaded in the controlling
+process before they start, so all share one folder), compiles each of them once. The folder is removed when the run ends, so
 no run sees another's entries.
 """
 
