@@ -350,7 +350,8 @@ def simulate(params: SimParams, scenarios: Scenarios, config: SimConfig = SimCon
     With several devices the batch is split over the ``"scenarios"`` axis of
     :func:`jaxslide.sharding.simulation_mesh` (``shard_map``): each device runs its N / D
     scenarios with the one-device code, sub-batches included, and the results keep the
-    batch's sharding. N not a multiple of D is padded with copies of scenario 0 and cut back
+    batch's sharding (a batch of fewer than :data:`MIN_SCENARIOS_PER_DEVICE` × D scenarios
+    runs unsplit). N not a multiple of D is padded with copies of scenario 0 and cut back
     (see :mod:`jaxslide.sharding`). Per scenario the results are those of one device up to
     float rounding (which depends on the batch size, as with the CPU sub-batches).
     """
@@ -358,13 +359,19 @@ def simulate(params: SimParams, scenarios: Scenarios, config: SimConfig = SimCon
     return _simulate(params, scenarios, config)
 
 
+#: A batch split over D devices needs at least this many scenarios per device; a smaller one
+#: runs on one device: for a few scenarios the split's synchronisation costs more than it
+#: saves (on the 2-core CPU the split pays from 4 scenarios per device; README, "Benchmarks").
+MIN_SCENARIOS_PER_DEVICE = 3
+
+
 @functools.partial(jax.jit, static_argnames=("config",))
 def _simulate(params: SimParams, scenarios: Scenarios, config: SimConfig) -> SimResult:
     mesh = sharding.simulation_mesh()
     devices = sharding.batch_devices(mesh)
-    if devices == 1:
-        return _simulate_on_device(params, scenarios, config)
     n = scenarios.nominal_speed.shape[0]
+    if devices == 1 or n < MIN_SCENARIOS_PER_DEVICE * devices:
+        return _simulate_on_device(params, scenarios, config)
     padded = -(-n // devices) * devices
     batch = PartitionSpec(sharding.BATCH_AXIS)
     # Parameters replicated (shard_map's transpose sums their gradient over the devices);

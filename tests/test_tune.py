@@ -149,7 +149,8 @@ def test_clipped_gradient_against_reverse_mode_and_a_numpy_twin(risk):
     reverse-mode gradient; clipped, it is the NumPy clip-and-average of per-scenario central
     differences of the costs."""
     with jax.enable_x64(True):
-        table = {"simulation": {"horizon": 2.0}, "objective": {"risk": risk,
+        # 1 s: contact at 0.3 s, the impact and 0.5 s of sliding at every speed.
+        table = {"simulation": {"horizon": 1.0}, "objective": {"risk": risk,
                                                                "cvar_fraction": 0.5}}
         scenarios = _float64(head_on_scenarios([0.5, 0.75, 1.0, 1.25], approach_time=0.3))
         z = jnp.asarray(gain_map.to_unconstrained(SlidingDSGains(), gain_map.DEFAULT_TUNED))
