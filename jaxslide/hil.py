@@ -82,6 +82,9 @@ REFERENCE_BACKEND = {"planar": "planar", "mujoco": "mjx"}
 #: as long with SIGSTOP); the operator's e-stop; SIGTERM to the runtime; SIGKILL to its loop.
 FAULTS = ("none", "silent", "nan", "bitflip", "garbage", "reset", "overrun", "estop", "sigterm",
           "sigkill")
+#: Wall time [s] the lockstep clock waits after sending SIGTERM (``fault = "sigterm"``) before
+#: its next tick, for the runtime's supervisor to forward it to the loop.
+LOCKSTEP_SIGNAL_WAIT_S = 0.2
 #: Seconds of the plant held at rest before the scenario starts (sensor configuration and the
 #: runtime's ~1 s offset calibration).
 PREROLL = 1.6
@@ -611,6 +614,12 @@ class Harness:
     def _signal_fault(self, proc) -> None:
         if self.fault == "sigterm":
             proc.send_signal(signal.SIGTERM)
+            if self.mode == "lockstep":
+                # The supervisor forwards the signal to its loop; in lockstep the next clock
+                # tick would otherwise race that forwarding (on a loaded machine the loop ran
+                # two more periods first), so the clock waits as a real 5 ms period would
+                # not need to.
+                time.sleep(LOCKSTEP_SIGNAL_WAIT_S)
         elif self.fault == "sigkill":
             children = _children(proc.pid)
             os.kill(children[0] if children else proc.pid, signal.SIGKILL)

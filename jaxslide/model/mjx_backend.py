@@ -65,6 +65,7 @@ scenario's pedestrian masses are written into the model at every step (:func:`wi
 
 from __future__ import annotations
 
+import concurrent.futures
 import contextlib
 import dataclasses
 import functools
@@ -395,8 +396,24 @@ def mjx_model(n_pedestrians: int, timestep: float, robot: Robot = QOLO) -> mjx.M
 @functools.lru_cache(maxsize=16)
 def _mjx_model(robot: Robot, n_pedestrians: int, timestep: float, x64: bool,
                device) -> mjx.Model:
+    # mjx.put_model commits its arrays to a device (jax.devices()[0] when given none) and runs
+    # JAX operations on them, which a context mesh of several devices (jax.set_mesh around
+    # the simulation) refuses. So it runs in a thread of its own, where no mesh is set and
+    # nothing is being traced, and its arrays come back as host values: uncommitted
+    # constants that a computation on any devices may use, or put on ``device`` where one is
+    # asked for.
+    def build():
+        with jax.enable_x64(x64):  # the caller's precision (a thread-local setting)
+            model = mjx.put_model(compile_model(n_pedestrians, timestep, robot), device=device)
+        return jax.tree_util.tree_map(
+            lambda x: np.asarray(x) if isinstance(x, jax.Array) else x, model)
+
+    with concurrent.futures.ThreadPoolExecutor(max_workers=1) as pool:
+        model = pool.submit(build).result()
     with jax.ensure_compile_time_eval():
-        return mjx.put_model(compile_model(n_pedestrians, timestep, robot), device=device)
+        put = (lambda x: jax.device_put(x, device)) if device is not None else jnp.asarray
+        return jax.tree_util.tree_map(
+            lambda x: put(x) if isinstance(x, np.ndarray) else x, model)
 
 
 def plant_values(plant: PlantParams, ped_mass, lay: Layout):
