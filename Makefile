@@ -16,11 +16,12 @@ demo: $(STAMP)
 	$(BIN)/jaxslide tune --config configs/tune.toml --out results/tune
 
 # Two pytest-xdist workers: most of the suite's time is XLA compiles, each single-threaded, so
-# two processes keep both cores of the CI machine busy. --dist loadfile keeps each test file on
-# one worker, so a module-scoped fixture (the 2-device subprocess of test_sharding, a tuning
-# run) runs once; the files are small enough against the whole for the two to stay balanced.
-test: $(STAMP)
-	$(BIN)/python -m pytest -q -n 2 --dist loadfile --durations=25
+# two processes keep both cores of the CI machine busy. --dist loadgroup hands out single
+# tests, except that the files with module-scoped fixtures (the 2-device subprocess of
+# test_sharding, a tuning run) mark themselves as one xdist_group, which stays on one worker,
+# so each fixture is built once; a whole-file split (loadfile) left one worker on the
+# benchmark smoke tests' file long after the other was done.
+	$(BIN)/python -m pytest -q -n 2 --dist loadgroup --durations=25
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_sim.py --json results/bench_sim.json

@@ -20,6 +20,10 @@ from jaxslide.model.mjx_backend import MOUNT_STIFFNESS
 from jaxslide.model.params import BumperSensor, PlantParams
 from jaxslide.validate import ConfigError
 
+# The module-scoped fixtures are built once per worker: this file's tests stay on one xdist
+# worker so that they are built once (make test runs --dist loadgroup).
+pytestmark = pytest.mark.xdist_group("test_calibration")
+
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 #: float32 arithmetic on forces of a few hundred newtons.
 FORCE_ATOL = 1e-3

@@ -13,6 +13,10 @@ from jaxslide.estimation import dataset as ds
 from jaxslide.estimation import evaluate, lstm, predict, train
 from jaxslide.config import ConfigError, SVRConfig, load_train_config, train_config_from_dict
 
+# The module-scoped fixtures are built once per worker: this file's tests stay on one xdist
+# worker so that they are built once (make test runs --dist loadgroup).
+pytestmark = pytest.mark.xdist_group("test_estimator_training")
+
 ROOT = Path(__file__).resolve().parents[1]
 SMALL = ROOT / "configs" / "calibration_small.toml"
 #: Statistics of the raw baseline against a direct NumPy computation (float32 data).

@@ -22,6 +22,10 @@ from jaxslide.simulate import simulate
 from jaxslide.tune.sensitivity.jacobian import as_float64
 from jaxslide.validate import ConfigError
 
+# The module-scoped fixtures are built once per worker: this file's tests stay on one xdist
+# worker so that they are built once (make test runs --dist loadgroup).
+pytestmark = pytest.mark.xdist_group("test_identify_plant")
+
 #: The loss at the synthetic truth: 0 up to the float32 rounding of the two compiled paths
 #: (the gradient's rematerialised rollout against the plain one) [σ²].
 ZERO_LOSS_TOL = 1e-6

@@ -17,6 +17,10 @@ from jaxslide.simulate import SimConfig, SimParams, simulate
 from jaxslide.tune.sensitivity import as_float64
 from tests.conftest import head_on_scenarios
 
+# The module-scoped fixtures are built once per worker: this file's tests stay on one xdist
+# worker so that they are built once (make test runs --dist loadgroup).
+pytestmark = pytest.mark.xdist_group("test_mjx_backend")
+
 mujoco = pytest.importorskip("mujoco")
 
 #: MJX against MuJoCo C, float64, same model and applied forces: largest state difference

@@ -20,6 +20,10 @@ from jaxslide.simulate import SimConfig, SimParams, simulate
 from jaxslide.tune.sensitivity import as_float64
 from tests.conftest import head_on_scenarios
 
+# The module-scoped fixtures are built once per worker: this file's tests stay on one xdist
+# worker so that they are built once (make test runs --dist loadgroup).
+pytestmark = pytest.mark.xdist_group("test_mjx_robot")
+
 pytest.importorskip("mujoco")
 
 QOLO_XML = mjx_backend.qolo_robot_mjcf()

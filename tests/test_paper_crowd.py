@@ -18,6 +18,10 @@ from jaxslide.control.modulated_ds import ModulatedDS
 from jaxslide.control.velocity_obstacle import VOAssist
 from jaxslide.experiments import paper_crowd as exp
 
+# The module-scoped fixtures are built once per worker: this file's tests stay on one xdist
+# worker so that they are built once (make test runs --dist loadgroup).
+pytestmark = pytest.mark.xdist_group("test_paper_crowd")
+
 ROOT = Path(__file__).resolve().parents[1]
 #: A short run: 2 scenarios per method, 6 s (the adversary meets a straight-driving bumper
 #: after 3.1–5.4 s), a 1 fps animation (6 frames).

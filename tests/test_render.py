@@ -33,6 +33,10 @@ from jaxslide.geometry import BumperGeometry
 from jaxslide.model.scenarios import generate_scenarios
 from jaxslide.simulate import simulate
 
+# The module-scoped fixtures are built once per worker: this file's tests stay on one xdist
+# worker so that they are built once (make test runs --dist loadgroup).
+pytestmark = pytest.mark.xdist_group("test_render")
+
 HORIZON, FPS, COUNT = 1.5, 10, 4
 CONFIG = f"[scenarios]\ncount = {COUNT}\nseed = 0\n[simulation]\nhorizon = {HORIZON}\n"
 #: Robot and pedestrian positions of scenario K simulated alone against the same scenario in

@@ -43,6 +43,10 @@ from jaxslide import geometry as jgeometry
 from jaxslide.control import sliding_ds as jsds
 from jaxslide_runtime import sliding_ds as rt
 
+# The module-scoped fixtures are built once per worker: this file's tests stay on one xdist
+# worker so that they are built once (make test runs --dist loadgroup).
+pytestmark = pytest.mark.xdist_group("test_runtime_parity")
+
 #: Absolute parity tolerance on commands [m/s, rad/s], angles [rad], forces [N], speeds [m/s].
 PARITY_ATOL = 1e-9
 #: Relative part, for the quantities the law does not bound (F_mag and the admittance state

@@ -28,6 +28,10 @@ from jaxslide.metrics import METRIC_NAMES
 from jaxslide.model.scenarios import ScenarioConfig, generate_scenarios
 from jaxslide.simulate import SimConfig, SimParams, simulate
 
+# The module-scoped fixtures are built once per worker: this file's tests stay on one xdist
+# worker so that they are built once (make test runs --dist loadgroup).
+pytestmark = pytest.mark.xdist_group("test_sharding")
+
 #: Sharded against one device, per metric and trajectory value: the batch size of each
 #: device's code differs, and XLA:CPU's float32 rounding depends on it (vector and
 #: remainder loops), amplified by the contact dynamics over 200 steps.

@@ -17,6 +17,10 @@ import pytest
 from conftest import reference_dir  # noqa: E402
 from jaxslide.estimation import svr
 
+# The module-scoped fixtures are built once per worker: this file's tests stay on one xdist
+# worker so that they are built once (make test runs --dist loadgroup).
+pytestmark = pytest.mark.xdist_group("test_svr")
+
 FLOAT32_TOLERANCE = 2e-5
 FLOAT64_TOLERANCE = 1e-12
 #: svr_predict against sklearn's NuSVR.predict (both float64), relative to max(|y|, 1).

@@ -21,6 +21,10 @@ litert = pytest.importorskip("ai_edge_litert.interpreter",
 from conftest import reference_dir  # noqa: E402
 from jaxslide.estimation import lstm, tflite_import  # noqa: E402
 
+# The module-scoped fixtures are built once per worker: this file's tests stay on one xdist
+# worker so that they are built once (make test runs --dist loadgroup).
+pytestmark = pytest.mark.xdist_group("test_tflite_import")
+
 RELATIVE_TOLERANCE = 1e-4
 #: README values for an all-zero window, and how many digits it gives.
 ZERO_WINDOW_OUTPUT = (0.14901, 0.38629, -0.02719)

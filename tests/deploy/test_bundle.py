@@ -20,6 +20,10 @@ from jaxslide_runtime.bundle import BundleError, content_hash, load_bundle
 from jaxslide.cli import main
 from jaxslide.estimation.lstm import init_weights, save_weights, to_arrays
 
+# The module-scoped fixtures are built once per worker: this file's tests stay on one xdist
+# worker so that they are built once (make test runs --dist loadgroup).
+pytestmark = pytest.mark.xdist_group("test_bundle")
+
 #: Random single-bit flips anywhere in the file, per test run.
 BIT_FLIPS = 300
 

@@ -28,6 +28,10 @@ from jaxslide_runtime.log import read_log
 from jaxslide.export import export
 from jaxslide.hil import FAULTS, HilScenario, run_hil
 
+# The module-scoped fixtures are built once per worker: this file's tests stay on one xdist
+# worker so that they are built once (make test runs --dist loadgroup).
+pytestmark = pytest.mark.xdist_group("test_hil")
+
 #: The sliding force band of the issue: F_n ± this [N], after the transient.
 BAND = 20.0
 #: The HIL run and the JAX simulation of the same scenario: largest differences accepted in the

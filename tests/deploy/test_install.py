@@ -11,6 +11,10 @@ from pathlib import Path
 
 import pytest
 
+# The module-scoped fixtures are built once per worker: this file's tests stay on one xdist
+# worker so that they are built once (make test runs --dist loadgroup).
+pytestmark = pytest.mark.xdist_group("test_install")
+
 ROOT = Path(__file__).resolve().parents[2]
 #: Packages the robot's computer must not need.
 FORBIDDEN = ("jax", "jaxlib", "flax", "optax", "jaxslide", "scipy", "tensorflow")

@@ -31,6 +31,10 @@ import pytest
 from jaxslide_runtime.lstm import (CHANNELS, HEADS, UNITS, WINDOW, LSTMEstimator,
                                    StreamingLSTM, lstm_forward)
 
+# The module-scoped fixtures are built once per worker: this file's tests stay on one xdist
+# worker so that they are built once (make test runs --dist loadgroup).
+pytestmark = pytest.mark.xdist_group("test_lstm_stream")
+
 #: Stream against the window forward pass, relative (see the module docstring).
 STREAM_RTOL = 1e-12
 #: Below this magnitude the bound is absolute [N, N, N·m].
