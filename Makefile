@@ -21,6 +21,7 @@ demo: $(STAMP)
 # test_sharding, a tuning run) mark themselves as one xdist_group, which stays on one worker,
 # so each fixture is built once; a whole-file split (loadfile) left one worker on the
 # benchmark smoke tests' file long after the other was done.
+test: $(STAMP)
 	$(BIN)/python -m pytest -q -n 2 --dist loadgroup --durations=25
 
 bench: $(STAMP)
