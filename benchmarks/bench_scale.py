@@ -46,8 +46,8 @@ latency, gains and objective):
    ``batch_mesh``, ``shard_scenarios``), beside the one-device step of the same run: the
    objective's and the gradient's largest relative differences (float rounding: each device
    simulates N / D scenarios with the one-device code) and the time ratio. On the CPU the
-   D devices are XLA host devices, set before JAX starts (``--devices`` is read from the
-   command line first, as in ``bench_sim.py``).
+   D devices are XLA host devices, set before JAX starts by ``bench_sim``'s import (``--devices``
+   read from the command line, else one device per core; the steps take theirs by mesh).
 
 Any point that fails (out of memory, a compile error) is recorded in the JSON as an
 ``error`` of that point and the run goes on.
@@ -63,41 +63,21 @@ import argparse
 import dataclasses
 import math
 import os
-import platform
 import resource
 import statistics
 import sys
 import time
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-def _requested_devices(argv) -> int:
-    """``--devices N`` read before jax starts: the CPU device count must be set first."""
-    for i, a in enumerate(argv):
-        if a == "--devices" and i + 1 < len(argv):
-            try:
-                return int(argv[i + 1])
-            except ValueError:
-                return 1  # argparse reports it
-        if a.startswith("--devices="):
-            try:
-                return int(a.split("=", 1)[1])
-            except ValueError:
-                return 1
-    return 1
-
-
-if _requested_devices(sys.argv) > 1 and "host_platform_device_count" not in os.environ.get(
-        "XLA_FLAGS", ""):
-    # Split the host CPU into N XLA devices (ignored by GPU backends).
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_"
-                               f"device_count={_requested_devices(sys.argv)}").strip()
+# bench_sim splits the host CPU into --devices N XLA devices (else one per core) when imported,
+# before JAX starts; the steps below pick their devices by explicit meshes.
+from bench_sim import _batches, device_info, load_average, versions  # noqa: E402
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from jaxslide.config import ConfigError, load_tune_config, with_overrides  # noqa: E402
 from jaxslide.control.sliding_ds import ControllerParams  # noqa: E402
@@ -124,34 +104,6 @@ MEMORY_WORKLOADS = ("forward", "reverse_remat", "forward_mode_clipped")
 
 # ---------------------------------------------------------------------------------------
 # Environment
-
-
-def cpu_count() -> int:
-    try:
-        return len(os.sched_getaffinity(0))
-    except (AttributeError, OSError):
-        return os.cpu_count() or 1
-
-
-def device_info() -> dict:
-    dev = jax.devices()[0]
-    return {"platform": dev.platform, "device_kind": dev.device_kind,
-            "device_count": jax.device_count(), "cpu_count": cpu_count(),
-            "machine": platform.machine()}
-
-
-def versions() -> dict:
-    import jaxlib
-
-    return {"python": platform.python_version(), "jax": jax.__version__,
-            "jaxlib": getattr(jaxlib, "__version__", "unknown"), "numpy": np.__version__}
-
-
-def load_average():
-    try:
-        return list(os.getloadavg())
-    except (AttributeError, OSError):
-        return None
 
 
 def device_memory_stats(device=None):
@@ -411,13 +363,6 @@ def compare(one: dict, many: dict) -> dict:
 # Driver
 
 
-def _ints(text: str) -> list[int]:
-    try:
-        return [int(x) for x in text.split(",") if x]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r}: give comma-separated integers") from None
-
-
 def parse_args(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -428,7 +373,7 @@ def parse_args(argv=None):
                          f"{CPU_COUNT} on the CPU)")
     ap.add_argument("--horizon", type=float, default=None,
                     help="simulated time [s] (default: the config's)")
-    ap.add_argument("--memory-batches", type=_ints, default=None,
+    ap.add_argument("--memory-batches", type=_batches, default=None,
                     help="comma-separated batch sizes of the memory fits, at least two "
                          f"(default {','.join(map(str, GPU_MEMORY_BATCHES))} on a GPU, "
                          f"{','.join(map(str, CPU_MEMORY_BATCHES))} on the CPU)")

@@ -321,9 +321,7 @@ def roofline(compiled, batch: int, control_steps: int, seconds: float, peaks: di
     if not loops:
         raise ValueError(f"no loop of the simulation's {HORIZON_SCOPE!r} scope (the control "
                          f"periods) in the compiled module")
-    trips = {body: trip for body, _, trip in cost.module.loops(entry)}
-    trips.update({b: t for name in cost.module.computations
-                  for b, _, t in cost.module.loops(name)})
+    trips = {b: t for name in cost.module.computations for b, _, t in cost.module.loops(name)}
     loop_total = {k: 0.0 for k in COST_KEYS}
     kernels = Counter()
     for body, cond, runs in loops:
