@@ -100,11 +100,13 @@ def set_cpu_devices(count: int) -> bool:
     fixed for the life of the process) or where the count was set through ``XLA_FLAGS`` or
     ``JAX_NUM_CPU_DEVICES``, which are left to win."""
     import jax
-    from jax._src import xla_bridge
 
-    if _cpu_count_set_elsewhere() or xla_bridge.backends_are_initialized():
+    if _cpu_count_set_elsewhere():
         return False
-    jax.config.update("jax_num_cpu_devices", int(count))
+    try:
+        jax.config.update("jax_num_cpu_devices", int(count))
+    except RuntimeError:  # JAX's own check: its backends have started
+        return False
     return True
 
 
