@@ -131,8 +131,7 @@ from jaxslide.config.read import read_toml  # noqa: E402
 from jaxslide.config.run import planner_from_dict, scenario_config_from_dict  # noqa: E402
 from jaxslide.model.scenarios import ScenarioConfig, generate_scenarios  # noqa: E402
 from jaxslide.sharding import batch_mesh, shard_scenarios  # noqa: E402
-from jaxslide.simulate import (SimConfig, SimParams, control_unroll, rollout,  # noqa: E402
-                               simulate)
+from jaxslide.simulate import SimConfig, SimParams, rollout, simulate  # noqa: E402
 from jaxslide.validate import ConfigError  # noqa: E402
 
 DEFAULT_BATCHES = (1, 64, 1024, 4096)
@@ -842,9 +841,9 @@ def parse_args(argv=None):
     ap.add_argument("--horizon", type=float, default=None,
                     help="simulated time [s] (default 2.0 = 400 control steps)")
     ap.add_argument("--substeps", type=int, default=SimConfig.substeps)
-    ap.add_argument("--unroll", type=int, default=0,
-                    help="control periods per loop iteration (SimConfig.unroll; default 0: the "
-                         "platform's, jaxslide.simulate.DEFAULT_UNROLL)")
+    ap.add_argument("--unroll", type=int, default=SimConfig.unroll,
+                    help="control periods per loop iteration (SimConfig.unroll; default "
+                         f"{SimConfig.unroll})")
     ap.add_argument("--latency", type=int, default=SimConfig.latency_steps,
                     help="command latency in control periods")
     ap.add_argument("--forward-mode", choices=("exact", "smooth"), default="exact",
@@ -991,8 +990,7 @@ def main(argv=None) -> dict:
     with jax.set_mesh(args.mesh):
         report = run(args, scen_all, crowd_all)
     report["config"]["mesh_devices"] = args.devices
-    report["config"]["unroll"] = {"requested": args.unroll, "forward": control_unroll(
-        sim_configs(args, "planar")[0]), "gradient": control_unroll(sim_configs(args, "planar")[1])}
+    report["config"]["unroll"] = args.unroll
     if args.c_baseline:
         report["c_baseline"] = c_baseline(args, scen_all)
     if "mjx" in args.backend or args.c_baseline:

@@ -35,7 +35,7 @@ SIMULATION = {
     "horizon": Range(0.01, 600.0),  # [s]
     "substeps": Range(1, 64, True),
     "latency_steps": Range(0, 100, True),
-    "unroll": Range(0, 64, True),  # control periods per loop iteration; 0: the platform's
+    "unroll": Range(1, 64, True),  # control periods per loop iteration
 }
 
 #: [controller] (``ControllerParams``); its gains are :data:`GAIN_RANGES`.

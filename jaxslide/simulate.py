@@ -77,9 +77,8 @@ class SimConfig:
     remat: rematerialise each control period in the backward pass (memory ∝ horizon ×
         carry only, at about one extra forward pass)
     unroll: control periods per iteration of the loop over the horizon (``lax.scan``'s
-        ``unroll``); 0: :data:`DEFAULT_UNROLL` of the platform. The results do not depend on
-        it beyond float rounding; the speed does (fewer loop iterations, fusion across
-        periods; a longer compile)
+        ``unroll``). The results do not depend on it beyond float rounding; the speed does
+        (fewer loop iterations, fusion across periods; a longer compile)
     """
 
     horizon: float = 10.0
@@ -91,7 +90,7 @@ class SimConfig:
     mjcf: str = ""
     record: bool = False
     remat: bool = False
-    unroll: int = 0
+    unroll: int = 1
     metrics: MetricConfig = MetricConfig()
 
     def __post_init__(self):
@@ -136,20 +135,6 @@ class Trajectory:
 class SimResult:
     metrics: Metrics
     trajectory: Trajectory | None = None
-
-
-#: Control periods per iteration of the horizon's loop where ``SimConfig.unroll`` is 0, per
-#: platform (``jax.default_backend()``), forward and (with ``remat``) gradient; other platforms
-#: take 1. Chosen by ``benchmarks/bench_sim.py --unroll`` (README, "Benchmarks").
-DEFAULT_UNROLL = {"cpu": (1, 1), "gpu": (1, 1)}
-
-
-def control_unroll(config: SimConfig) -> int:
-    """The ``unroll`` of the loop over control periods for ``config`` on this platform."""
-    if config.unroll:
-        return config.unroll
-    forward, gradient = DEFAULT_UNROLL.get(jax.default_backend(), (1, 1))
-    return gradient if config.remat else forward
 
 
 #: Physics sub-steps are unrolled when there are at most this many and ``config.remat`` is
@@ -283,8 +268,7 @@ def rollout(params: SimParams, scenario: Scenarios, config: SimConfig) -> SimRes
         return (new_plant, ctrl_state, est_state, queue, mstate), record
 
     body = jax.checkpoint(control_period) if config.remat else control_period
-    carry, trajectory = scan_periods(body, carry0, scenario.key, n_steps,
-                                     control_unroll(config))
+    carry, trajectory = scan_periods(body, carry0, scenario.key, n_steps, config.unroll)
     metrics = finalize_metrics(carry[-1], horizon=n_steps * dt_control, dt=dt_control,
                                force_limit=ctrl.sliding.force_limit, attractor=scenario.attractor)
     return SimResult(metrics=metrics, trajectory=trajectory)
