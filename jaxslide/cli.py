@@ -455,6 +455,107 @@ def _add_sensitivity_parser(sub):
     p.set_defaults(func=_sensitivity)
 
 
+def _safety(args) -> int:
+    import dataclasses
+
+    import jax
+
+    from jaxslide.config import load_run_config
+    from jaxslide.safety import run as safety
+    from jaxslide.safety.report import TABLE_EVENTS, estimate
+    from jaxslide.safety.sampling import Proposal
+
+    run = load_run_config(args.config)
+    run = dataclasses.replace(run, sim=_with_mjcf(run.sim, args.mjcf))
+    run, source = _with_plant(run, args.plant, _record_mjcf(_run_source(args.config), run.sim))
+    if args.seed is not None:
+        run = dataclasses.replace(run, scenarios=dataclasses.replace(run.scenarios,
+                                                                     seed=args.seed))
+    shape = {k: getattr(args, k) for k in ("defensive", "speed_tilt", "angle_width",
+                                           "adversarial_share")}
+    given = [f"--{k.replace('_', '-')}" for k, v in shape.items() if v is not None]
+    if given and not args.importance:
+        raise ValueError(f"{', '.join(given)}: proposal settings need --importance")
+    proposal = None
+    if args.importance:
+        proposal = Proposal(**{("adversarial" if k == "adversarial_share" else k): v
+                               for k, v in shape.items() if v is not None})
+    count, chunk = safety.default_size(jax.default_backend())
+    settings = safety.SafetySettings(
+        count=args.count if args.count is not None else count,
+        chunk=min(args.chunk if args.chunk is not None else chunk,
+                  args.count if args.count is not None else count),
+        proposal=proposal, confidence=args.confidence,
+        horizon=args.horizon if args.horizon is not None else run.sim.horizon)
+    sets = safety.gain_sets(args.gains, run.params)
+    print(f"safety: {settings.count:,} scenarios in chunks of {settings.chunk:,}, "
+          f"{settings.horizon:g} s, {'importance' if proposal else 'plain'} sampling; gain "
+          f"sets {', '.join(s.label for s in sets)} (controller mode exact)")
+    doc = safety.run_safety(run, sets, settings, args.out, source=source, resume=args.resume,
+                            progress=not args.no_progress)
+    rows = [{"gain set": label, "n": r["overall"]["n"],
+             **{TABLE_EVENTS[e]: "{:.2e} [{:.1e}, {:.1e}]".format(*estimate(r["overall"], e))
+                for e in TABLE_EVENTS}}
+            for label, r in doc["results"].items()]
+    print(grouping.format_columns(rows, ["gain set", "n"] + list(TABLE_EVENTS.values())))
+    for d in doc["differences"]:
+        e = d["overall"]["events"]["transient"]
+        print(f"{d['a']} - {d['b']}: peak > 260 N difference {e['difference']:+.2e} "
+              f"[{e['lo']:+.1e}, {e['hi']:+.1e}] (paired)")
+    print(f"{doc['rollouts']:,} rollouts in {doc['seconds']:.1f} s")
+    for path in [Path(args.out) / safety.RESULT] + [Path(p) for p in doc["files"]]:
+        print(f"wrote {path}")
+    return 0
+
+
+def _add_safety_parser(sub) -> None:
+    from jaxslide.safety.run import NAMED_SETS
+    from jaxslide.safety.sampling import Proposal
+
+    d = Proposal()
+    p = sub.add_parser(
+        "safety", help="ISO/TS 15066 exceedance probabilities of gain sets, with bounds",
+        description="Simulate N scenarios of the config's distribution (in chunks; memory "
+                    "does not grow with N) under each gain set, and count per pedestrian "
+                    "type, behaviour, speed and impact angle how often the force exceeds the "
+                    "lower-leg limits (transient 260 N, quasi-static 130 N, in the sliding "
+                    "phase), hits a bystander or the hull, or the robot freezes, with exact "
+                    "Clopper-Pearson bounds and paired differences between the sets. Writes "
+                    "DIR/safety.json, report.pdf and report.png (README, 'Safety evidence').")
+    p.add_argument("--config", default="configs/default.toml",
+                   help="run config (default configs/default.toml)")
+    p.add_argument("--gains", nargs="+", default=["paper"], metavar="[LABEL=]SOURCE",
+                   help=f"gain sets, each {', '.join(NAMED_SETS)} or a gains.json (or a "
+                        f"tuning run's folder); default paper")
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--count", type=int,
+                   help="scenarios (default 1,048,576 on a GPU, 8192 on the CPU)")
+    p.add_argument("--chunk", type=int,
+                   help="scenarios per chunk (default 131,072 on a GPU, 2048 on the CPU)")
+    p.add_argument("--horizon", type=float, help="simulated time [s] (default: the config's)")
+    p.add_argument("--seed", type=int, help="scenario seed (default: the config's)")
+    p.add_argument("--confidence", type=float, default=0.95,
+                   help="confidence level of every interval (default 0.95)")
+    p.add_argument("--importance", action="store_true",
+                   help="importance sampling: speed, impact angle and behaviour from a "
+                        "defensive mixture concentrated on fast, central, adversarial impacts")
+    p.add_argument("--defensive", type=float,
+                   help=f"share of draws from the config's distribution (default {d.defensive})")
+    p.add_argument("--speed-tilt", type=float,
+                   help=f"exponential tilt towards the fastest speed (default {d.speed_tilt})")
+    p.add_argument("--angle-width", type=float,
+                   help=f"width of the impact angle about 0 [rad] (default {d.angle_width})")
+    p.add_argument("--adversarial-share", type=float,
+                   help=f"proposal probability of an adversarial pedestrian (default "
+                        f"{d.adversarial})")
+    p.add_argument("--resume", action="store_true",
+                   help="continue from DIR/checkpoint.npz (same run; --count may be larger)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    _add_mjcf_argument(p)
+    _add_plant_argument(p)
+    p.set_defaults(func=_safety)
+
+
 def _add_estimator_parser(sub):
     est = sub.add_parser("estimator", help="the learned contact estimator (SPEC §8)")
     est_sub = est.add_subparsers(dest="estimator_command", required=True)
@@ -606,6 +707,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_estimator_parser(sub)
     _add_tune_parser(sub)
     _add_sensitivity_parser(sub)
+    _add_safety_parser(sub)
     _add_export_parser(sub)
     _add_hil_parser(sub)
     _add_render_parser(sub)

@@ -18,6 +18,13 @@ separately) sampled at the 200 Hz control rate:
   ∫ max(f_p - 130 N, 0) dt [N·s] above the ISO/TS 15066 lower-leg quasi-static limit, with
   f_p the whole force on each pedestrian (bumper and hull), summed over pedestrians; the
   same ``*_transient`` against the transient limit (260 N).
+- ``sliding_time_above_quasi_static`` / ``sliding_impulse_above_quasi_static``: the same
+  time [s] and impulse [N·s] of the arc force f above 130 N, over the sliding phase only:
+  the samples at or after the settle time with f above ``contact_force`` (as for
+  ``mean_force``). A run that never settles has no such phase; its phase is taken to start
+  ``transient_allowance`` (0.5 s, the longest contact ISO/TS 15066 treats as transient)
+  after the onset, so that a force held above the limit without ever settling counts.
+  The impact itself is left to ``*_transient``.
 - ``progress``: reduction of the distance from the planner's tracked point to the attractor
   [m]; ``time_to_goal``: first time within ``goal_radius`` (horizon if never) [s];
   ``reached_goal``; ``lateral_deviation``: max distance from the straight start–attractor
@@ -76,6 +83,7 @@ class MetricConfig:
     reconnect_gap: float = 0.25  # [s] separation that makes a new contact episode
     quasi_static_limit: float = ISO_LOWER_LEG_QUASI_STATIC_LIMIT  # [N]
     transient_limit: float = ISO_LOWER_LEG_TRANSIENT_LIMIT  # [N]
+    transient_allowance: float = 0.5  # [s] sliding phase of an unsettled run starts this late
     frozen_speed: float = 0.05  # [m/s]
     goal_radius: float = 0.15  # [m]
     force_width: float = 5.0  # [N] width of the smooth surrogates' force thresholds
@@ -97,6 +105,8 @@ class MetricState:
     phase: jnp.ndarray  # (3,) count, sum, sum of squares over the sliding phase
     contact: jnp.ndarray  # (3,) the same over all contact samples after onset
     iso: jnp.ndarray  # (len(ISO_INTEGRALS),) the ISO exposure integrals, by name there
+    sliding_iso: jnp.ndarray  # (6,) samples and Σ excess of f above 130 N: in the current
+    #   in-band run, in the sliding phase, and after onset + transient_allowance
     frozen_time: jnp.ndarray
     arrived: jnp.ndarray
     arrival_time: jnp.ndarray
@@ -168,6 +178,8 @@ class Metrics:
     impulse_above_quasi_static: jnp.ndarray = metric_field("N·s")
     time_above_transient: jnp.ndarray = metric_field("s", piecewise_constant=True)
     impulse_above_transient: jnp.ndarray = metric_field("N·s")
+    sliding_time_above_quasi_static: jnp.ndarray = metric_field("s", piecewise_constant=True)
+    sliding_impulse_above_quasi_static: jnp.ndarray = metric_field("N·s")
     progress: jnp.ndarray = metric_field("m")
     time_to_goal: jnp.ndarray = metric_field("s", piecewise_constant=True)
     reached_goal: jnp.ndarray = metric_field(indicator=True)
@@ -201,7 +213,8 @@ def init_metric_state(point, attractor, n_pedestrians: int) -> MetricState:
     return MetricState(
         peak=z, contacted=z, onset_time=z, run=z, run_sum=z, run_sumsq=z, settled=z,
         settle_time=z, phase=jnp.zeros(3, point.dtype), contact=jnp.zeros(3, point.dtype),
-        iso=jnp.zeros(len(ISO_INTEGRALS), point.dtype), frozen_time=z, arrived=z,
+        iso=jnp.zeros(len(ISO_INTEGRALS), point.dtype),
+        sliding_iso=jnp.zeros(6, point.dtype), frozen_time=z, arrived=z,
         arrival_time=z,
         start=point, lateral=z, last_distance=jnp.linalg.norm(attractor - point),
         gap=jnp.full((n_pedestrians,), 1e3, point.dtype),
@@ -246,6 +259,16 @@ def update_metric_state(cfg: MetricConfig, m: MetricState, *, time, dt, force_li
         "impulse_above_transient": jnp.sum(jnp.maximum(ped_forces - cfg.transient_limit, 0.0)),
     }
     iso = m.iso + dt * jnp.stack([iso_rates[name] for name in ISO_INTEGRALS])
+    # Sliding-phase exceedance of f, kept like phase: the in-band run's share joins the
+    # phase when it turns out to be the settle window.
+    above = jnp.stack([(f > cfg.quasi_static_limit).astype(f.dtype),
+                       jnp.maximum(f - cfg.quasi_static_limit, 0.0)])
+    run_above = jnp.where(in_band, m.sliding_iso[0:2] + above, 0.0)
+    phase_above = (m.sliding_iso[2:4] + jnp.where(settle_now, run_above, 0.0)
+                   + jnp.where((m.settled > 0.5) & in_contact, above, 0.0))
+    late = after_onset & in_contact & (time - onset_time >= cfg.transient_allowance - 0.5 * dt)
+    late_above = m.sliding_iso[4:6] + jnp.where(late, above, 0.0)
+    sliding_iso = jnp.concatenate([run_above, phase_above, late_above])
 
     distance = jnp.linalg.norm(attractor - point)
     arrive_now = (distance < cfg.goal_radius) & (m.arrived < 0.5)
@@ -277,7 +300,7 @@ def update_metric_state(cfg: MetricConfig, m: MetricState, *, time, dt, force_li
     return MetricState(
         peak=jnp.maximum(m.peak, f), contacted=contacted, onset_time=onset_time, run=run,
         run_sum=run_sum, run_sumsq=run_sumsq, settled=settled, settle_time=settle_time,
-        phase=phase, contact=contact, iso=iso,
+        phase=phase, contact=contact, iso=iso, sliding_iso=sliding_iso,
         frozen_time=m.frozen_time + dt * frozen.astype(f.dtype),
         arrived=jnp.maximum(m.arrived, arrive_now.astype(f.dtype)),
         arrival_time=jnp.where(arrive_now, time, m.arrival_time), start=m.start,
@@ -306,6 +329,7 @@ def finalize_metrics(m: MetricState, *, horizon, dt, force_limit, attractor) -> 
     total = jnp.sum(m.episodes)
     start_distance = jnp.linalg.norm(attractor - m.start)
     zero = jnp.zeros_like(mean)
+    sliding_above = jnp.where(settled, m.sliding_iso[2:4], m.sliding_iso[4:6])
     return Metrics(
         peak_force=m.peak, contacted=contacted,
         onset_time=jnp.where(contacted, m.onset_time, horizon),
@@ -319,6 +343,8 @@ def finalize_metrics(m: MetricState, *, horizon, dt, force_limit, attractor) -> 
         secondary_collisions=jnp.maximum(total - 1.0, 0.0),
         bystander_collisions=jnp.sum(m.episodes[1:]), hull_contact_time=m.hull_time,
         peak_hull_force=m.hull_peak,
+        sliding_time_above_quasi_static=sliding_above[0] * dt,
+        sliding_impulse_above_quasi_static=sliding_above[1] * dt,
         soft_force_rms=jnp.sqrt(jnp.maximum(
             m.integral("soft_squared_force_error")
             / (m.integral("soft_sliding_time") + SLIDING_TIME_FLOOR), RMS_FLOOR ** 2)),

@@ -81,6 +81,12 @@ def reference_metrics(tr, i, attractor, cfg: MetricConfig, f_n=45.0, f_a=15.0, d
     out["std_force"] = vals.std() if vals.size > 1 else 0.0
     out["force_error"] = vals.mean() - f_n if vals.size else 0.0
     out["sliding_time"] = dt * vals.size
+    if settle is None and above.size:  # unsettled: the phase starts transient_allowance late
+        late = np.arange(T) >= above[0] + int(round(cfg.transient_allowance / dt))
+        phase = in_contact & late
+    excess = np.where(phase, bumper - cfg.quasi_static_limit, 0.0)
+    out["sliding_time_above_quasi_static"] = dt * np.sum(excess > 0)
+    out["sliding_impulse_above_quasi_static"] = dt * np.sum(np.maximum(excess, 0.0))
     out["time_above_quasi_static"] = dt * np.sum(force > cfg.quasi_static_limit)
     out["impulse_above_quasi_static"] = dt * np.sum(np.maximum(force - cfg.quasi_static_limit, 0))
     out["time_above_transient"] = dt * np.sum(force > cfg.transient_limit)
@@ -133,6 +139,8 @@ COVERAGE = {
     "never settled": lambda r: r["contacted"] and not r["settled"],
     "above the quasi-static limit": lambda r: r["impulse_above_quasi_static"] > 0,
     "above the transient limit": lambda r: r["impulse_above_transient"] > 0,
+    "above the quasi-static limit while sliding": (
+        lambda r: r["sliding_impulse_above_quasi_static"] > 0),
     "in contact, below the transient limit": lambda r: (r["contacted"]
                                                          and r["time_above_transient"] == 0),
     "force above F_n": lambda r: r["force_error"] > 0,
@@ -148,16 +156,20 @@ COVERAGE = {
 
 
 def test_online_metrics_match_the_offline_reference():
-    """Every metric against the offline reference, on the paper's four speeds and on generated
-    scenarios with bystanders (one of them moved onto the robot's path, 3.2 m ahead, so that
-    it is hit), which between them cover each case of COVERAGE."""
+    """Every metric against the offline reference, on the paper's four speeds (with the sliding
+    DS and without a controller) and on generated scenarios with bystanders (one of them moved
+    onto the robot's path, 3.2 m ahead, so that it is hit), which between them cover each case
+    of COVERAGE."""
     cfg = SimConfig(horizon=HORIZON, record=True)
     generated = generate_scenarios(ScenarioConfig(count=12, seed=5, bystanders=2))
     generated = generated.replace(ped_position=generated.ped_position.at[3, 1].set([3.2, 0.0]))
-    scenarios = [paper_speed_scenarios(repetitions=1, seed=2), generated]
+    paper = paper_speed_scenarios(repetitions=1, seed=2)
+    # Without the sliding DS the robot keeps pushing: forces above 130 N long after the onset.
+    pushing = SimParams().replace(controller=SimParams().controller.replace(kind="none"))
+    runs = [(paper, SimParams()), (generated, SimParams()), (paper, pushing)]
     refs = []
-    for sc in scenarios:
-        res = jax.device_get(simulate(SimParams(), sc, cfg))
+    for sc, params in runs:
+        res = jax.device_get(simulate(params, sc, cfg))
         for i in range(sc.size):
             ref = reference_metrics(res.trajectory, i, np.asarray(sc.attractor[i]), cfg.metrics)
             for key, value in ref.items():
@@ -194,14 +206,15 @@ def hand_built_force_record():
     return force
 
 
-def online_metrics_of(force, cfg: MetricConfig, dt=HAND_DT):
+def online_metrics_of(force, cfg: MetricConfig, dt=HAND_DT, force_limit=45.0):
     """finalize_metrics of the online accumulators fed the (T, P) ``force`` record (all on the
-    bumper arc, robot standing at the origin, attractor 5 m ahead)."""
+    bumper arc, robot standing at the origin, attractor 5 m ahead; F_n = ``force_limit``,
+    F_a = 15 N)."""
     point, attractor = jnp.zeros(2), jnp.array([5.0, 0.0])
 
     def step(m, inputs):
         k, f = inputs
-        m = update_metric_state(cfg, m, time=k * dt, dt=dt, force_limit=45.0,
+        m = update_metric_state(cfg, m, time=k * dt, dt=dt, force_limit=force_limit,
                                 activation_force=15.0, ped_forces=f, on_arc=jnp.ones_like(f),
                                 speed=jnp.zeros(()), point=point, attractor=attractor)
         return m, None
@@ -210,7 +223,7 @@ def online_metrics_of(force, cfg: MetricConfig, dt=HAND_DT):
     def run(force):
         m0 = init_metric_state(point, attractor, force.shape[1])
         m, _ = jax.lax.scan(step, m0, (jnp.arange(force.shape[0], dtype=force.dtype), force))
-        return finalize_metrics(m, horizon=force.shape[0] * dt, dt=dt, force_limit=45.0,
+        return finalize_metrics(m, horizon=force.shape[0] * dt, dt=dt, force_limit=force_limit,
                                 attractor=attractor)
 
     return jax.device_get(run(jnp.asarray(force, jnp.float32)))
@@ -234,6 +247,38 @@ def test_bystander_collisions_count_every_bystander_episode_and_none_of_pedestri
     assert METRIC_UNITS["bystander_collisions"] == "-"
     assert "bystander_collisions" in PIECEWISE_CONSTANT_METRICS
     assert "bystander_collisions" not in INDICATOR_METRICS
+
+
+def test_sliding_phase_exceedance_by_hand():
+    """Worked by hand at 5 ms per sample, 400 samples, limit 130 N, hold 0.2 s (40 samples),
+    transient_allowance 0.5 s (100 samples)."""
+    cfg = MetricConfig()
+    # Settled: a 300 N impact (samples 10-19) before the force settles at F_n = 45 N (window
+    # from sample 20), then a 150 N excursion (200-209). Only the excursion is in the
+    # sliding phase: 10 samples, 0.05 s, ∫ (150 - 130) dt = 1.0 N·s.
+    f = np.zeros((400, 1))
+    f[10:20], f[20:], f[200:210] = 300.0, 45.0, 150.0
+    m = online_metrics_of(f, cfg)
+    assert bool(m.settled)
+    np.testing.assert_allclose(float(m.time_above_quasi_static), 0.1, atol=1e-6)
+    np.testing.assert_allclose(float(m.sliding_time_above_quasi_static), 0.05, atol=1e-6)
+    np.testing.assert_allclose(float(m.sliding_impulse_above_quasi_static), 1.0, rtol=1e-5)
+    # Never settled: 150 N from sample 10 on (out of F_n ± 20 N). The phase starts 100
+    # samples after the onset: samples 110-399, 1.45 s, 290 · 20 N · 5 ms = 29 N·s.
+    f = np.zeros((400, 1))
+    f[10:] = 150.0
+    m = online_metrics_of(f, cfg)
+    assert not bool(m.settled)
+    np.testing.assert_allclose(float(m.sliding_time_above_quasi_static), 1.45, atol=1e-6)
+    np.testing.assert_allclose(float(m.sliding_impulse_above_quasi_static), 29.0, rtol=1e-5)
+    # Settled above the limit: F_n = 120 N, 135 N from sample 10 is in band at once, so the
+    # settle window's own samples join the phase: 390 samples, 1.95 s, 390 · 5 N · 5 ms.
+    f = np.zeros((400, 1))
+    f[10:] = 135.0
+    m = online_metrics_of(f, cfg, force_limit=120.0)
+    assert bool(m.settled)
+    np.testing.assert_allclose(float(m.sliding_time_above_quasi_static), 1.95, atol=1e-6)
+    np.testing.assert_allclose(float(m.sliding_impulse_above_quasi_static), 9.75, rtol=1e-5)
 
 
 def test_bystander_collisions_through_simulate_with_a_bystander_in_the_path():

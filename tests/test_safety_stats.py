@@ -30,6 +30,9 @@ def random_chunk(n, seed, weighted=False):
         impulse_above_quasi_static=rng.exponential(5.0, n),
         time_above_transient=np.where(rng.random(n) < 0.1, rng.exponential(0.02, n), 0.0),
         impulse_above_transient=rng.exponential(0.5, n),
+        sliding_time_above_quasi_static=np.where(rng.random(n) < 0.1,
+                                                 rng.exponential(0.2, n), 0.0),
+        sliding_impulse_above_quasi_static=rng.exponential(2.0, n),
         bystander_impulse=np.where(rng.random(n) < 0.05, rng.exponential(3.0, n), 0.0),
         hull_impulse=np.where(rng.random(n) < 0.2, rng.exponential(1.0, n), 0.0),
         frozen_time=rng.exponential(0.5, n), group=rng.integers(-1, len(LABELS), n),
@@ -131,6 +134,17 @@ def test_chunked_equals_unchunked_and_merge_equals_update(weighted):
     assert adult["labels"] == {"pedestrian": "adult"}
     assert adult["n"] == np.isin(data.group, [0, 1]).sum()
     assert res["overall"]["peak_force"]["tail"][0] == 1.0
+    # a pooled grid over both conditions is the groups themselves, in the same order
+    grid = whole.pooled(("pedestrian", "behaviour"))
+    assert [g["labels"] for g in grid] == [dict(zip(SPEC.parts, lab)) for lab in
+                                           [(p, b) for p in ("adult", "child")
+                                            for b in ("static", "adversarial", "walking")]]
+    cells = {tuple(g["labels"].values()): g for g in grid}
+    for entry in res["groups"]:
+        assert cells[tuple(entry["labels"].values())]["events"] == entry["events"]
+    assert sum(g["n"] for g in grid) == res["overall"]["n"] - (data.group < 0).sum()
+    with pytest.raises(ValueError, match="not conditions"):
+        whole.pooled(("speed",))
     assert ("weighted" in res["overall"]) == weighted
 
 
@@ -153,6 +167,8 @@ def gaussian_tail_chunk(x, w):
     return SafetyChunk(peak_force=260.0 + 50.0 * (x - 3.0), time_above_quasi_static=zero,
                        impulse_above_quasi_static=zero, time_above_transient=zero,
                        impulse_above_transient=np.maximum(x - 3.0, 0.0),
+                       sliding_time_above_quasi_static=zero,
+                       sliding_impulse_above_quasi_static=zero,
                        bystander_impulse=zero, hull_impulse=zero, frozen_time=zero,
                        group=np.zeros(x.shape, int), weight=w)
 
@@ -257,7 +273,7 @@ def test_bad_specs_refused():
         SafetySpec(labels=("a",), peak_edges=(0.0, 10.0, 5.0))
     with pytest.raises(ValueError, match="different specs"):
         SafetyCounts.empty(SPEC).merge(SafetyCounts.empty(SafetySpec(labels=("a",))))
-    assert len(QUANTITIES) == 7
+    assert len(QUANTITIES) == 9
 
 
 def test_scenario_grouping_gives_every_chunk_the_same_groups():

@@ -248,10 +248,11 @@ class ScenarioConfig:
 
 def _pedestrian_columns(types: np.ndarray, jitter: np.ndarray) -> dict[str, np.ndarray]:
     cols = {}
+    types = np.asarray(types, int)
     for field in ("mass", "radius", "stance_stiffness", "stance_damping", "braced_force",
                   "walking_force"):
-        base = np.array([PEDESTRIAN_BODY[PEDESTRIAN_TYPES[t]][field] for t in types.ravel()])
-        cols[field] = base.reshape(types.shape)
+        table = np.array([float(PEDESTRIAN_BODY[t][field]) for t in PEDESTRIAN_TYPES])
+        cols[field] = table[types]
     cols["stance_stiffness"] = cols["stance_stiffness"] * (1.0 + jitter)
     return cols
 
@@ -277,6 +278,16 @@ def generate_scenarios(config: ScenarioConfig) -> Scenarios:
     generator: reproducible across platforms and JAX versions)."""
     if config.family == "crowd":
         return generate_crowd_scenarios(config)
+    return build_scenarios(**collision_draws(config))
+
+
+def collision_draws(config: ScenarioConfig) -> dict:
+    """The collision family's random draws from ``config.seed``, as the keyword arguments of
+    :func:`build_scenarios`: speed (N,) [m/s], angle (N,) γ₀ [rad], behaviour (N,) index into
+    BEHAVIOURS, ped_types (N, P), walk_velocity (N, 2) [m/s], jitter (N, P), friction (N,),
+    offset (N, 6), keys (N, 2) uint32, bystander (N, P, 2), and the config's placement
+    constants. A sampler that draws some of them from another distribution (the importance
+    sampling of ``jaxslide safety``) replaces those entries before building."""
     rng = np.random.default_rng(config.seed)
     n, p = config.count, 1 + config.bystanders
     speed, angle, ped_types = _draw_speeds_angles_types(rng, config, n, p)
@@ -293,7 +304,7 @@ def generate_scenarios(config: ScenarioConfig) -> Scenarios:
     offset = rng.normal(size=(n, 6))
     keys = rng.integers(0, 2**32, size=(n, 2), dtype=np.uint32)
     bystander = rng.uniform(-1.0, 1.0, size=(n, p, 2))
-    return build_scenarios(
+    return dict(
         speed=speed, angle=angle, behaviour=behaviour, ped_types=ped_types,
         walk_velocity=walk_speed[:, None] * np.stack([np.cos(walk_heading), np.sin(walk_heading)], -1),
         jitter=jitter, friction=friction, offset=offset, keys=keys,

@@ -18,7 +18,11 @@ ISO/TS 15066 Annex A are the only body region the model contacts, SPEC §6):
   for longer, in total, than ``quasi_static_grace`` (0.5 s: ISO/TS 15066 treats a contact
   that lasts longer than that as quasi-static, so the transient allowance no longer covers
   it): ``time_above_quasi_static > quasi_static_grace``. The metric counts time over the
-  whole run, which includes the impact: this is conservative for the sliding phase.
+  whole run, which includes the impact.
+- ``sliding``: the force on the bumper exceeded the quasi-static limit during the sliding
+  phase, the part of the contact the sliding DS regulates (after the force settled, or from
+  0.5 s after the onset where it never did; :mod:`jaxslide.metrics`):
+  ``sliding_time_above_quasi_static > 0``.
 - ``bystander``: any contact with a bystander (a pedestrian other than the one the scenario
   aims at): ``bystander_impulse > contact_impulse``.
 - ``hull``: any contact on the rigid, unsensed hull: ``hull_impulse > contact_impulse``.
@@ -70,15 +74,17 @@ FROZEN_THRESHOLD = 1.0
 PEAK_FORCE_EDGES = tuple(np.linspace(0.0, 1000.0, 201).tolist())
 
 #: The per-scenario events counted (module doc), in the order of the count arrays.
-EVENTS = ("transient", "quasi_static", "bystander", "hull", "frozen")
+EVENTS = ("transient", "quasi_static", "sliding", "bystander", "hull", "frozen")
 #: The per-scenario exposures summed, Metrics fields, in the order of the sum arrays.
 QUANTITIES = ("time_above_quasi_static", "impulse_above_quasi_static",
               "time_above_transient", "impulse_above_transient",
+              "sliding_time_above_quasi_static", "sliding_impulse_above_quasi_static",
               "bystander_impulse", "hull_impulse", "frozen_time")
 #: Units of QUANTITIES.
 QUANTITY_UNITS = {"time_above_quasi_static": "s", "impulse_above_quasi_static": "N·s",
                   "time_above_transient": "s", "impulse_above_transient": "N·s",
-                  "bystander_impulse": "N·s", "hull_impulse": "N·s", "frozen_time": "s"}
+                  "sliding_time_above_quasi_static": "s",
+                  "sliding_impulse_above_quasi_static": "N·s", "bystander_impulse": "N·s", "hull_impulse": "N·s", "frozen_time": "s"}
 
 
 # --------------------------------------------------------------------------- intervals
@@ -277,6 +283,8 @@ class SafetyChunk:
     impulse_above_quasi_static: np.ndarray
     time_above_transient: np.ndarray
     impulse_above_transient: np.ndarray
+    sliding_time_above_quasi_static: np.ndarray
+    sliding_impulse_above_quasi_static: np.ndarray
     bystander_impulse: np.ndarray
     hull_impulse: np.ndarray
     frozen_time: np.ndarray
@@ -331,6 +339,7 @@ class SafetyChunk:
         return np.stack([
             (self.peak_force > spec.transient_limit) | (self.time_above_transient > 0),
             self.time_above_quasi_static > spec.quasi_static_grace,
+            self.sliding_time_above_quasi_static > 0,
             self.bystander_impulse > spec.contact_impulse,
             self.hull_impulse > spec.contact_impulse,
             self.frozen_time > spec.frozen_threshold], axis=1)
@@ -487,6 +496,10 @@ class SafetyCounts:
                                  "unit": QUANTITY_UNITS[q]} for i, q in enumerate(QUANTITIES)},
                 "peak_force_tail": tail.tolist()}
 
+    def pooled(self, parts) -> list[dict]:
+        """The statistics pooled per combination of levels of ``parts`` (:func:`pooled`)."""
+        return pooled(self.spec, self._row, tuple(parts))
+
     def result(self) -> dict[str, Any]:
         """JSON-ready statistics: ``overall`` (every scenario), ``groups`` (one entry per
         group of the spec, with its labels) and ``marginals`` (per crossed condition, one
@@ -506,6 +519,7 @@ class SafetyCounts:
 def _definitions(spec: SafetySpec) -> dict[str, str]:
     return {"transient": f"peak_force > {spec.transient_limit} N or time_above_transient > 0",
             "quasi_static": f"time_above_quasi_static > {spec.quasi_static_grace} s",
+            "sliding": "sliding_time_above_quasi_static > 0 s",
             "bystander": f"bystander_impulse > {spec.contact_impulse} N·s",
             "hull": f"hull_impulse > {spec.contact_impulse} N·s",
             "frozen": f"frozen_time > {spec.frozen_threshold} s"}
@@ -513,17 +527,30 @@ def _definitions(spec: SafetySpec) -> dict[str, str]:
 
 def _marginals(spec: SafetySpec, row) -> dict[str, list]:
     """Per crossed condition, one pooled entry per level (in order of first appearance)."""
-    out = {}
     if len(spec.parts) < 2:
-        return out
-    for j, part in enumerate(spec.parts):
-        levels = list(dict.fromkeys(lab[j] for lab in spec.labels))
-        entries = []
-        for level in levels:
-            select = np.array([lab[j] == level for lab in spec.labels] + [False])
-            entries.append({"labels": {part: level}, **row(select)})
-        out[part] = entries
-    return out
+        return {}
+    return {part: pooled(spec, row, (part,)) for part in spec.parts}
+
+
+def pooled(spec: SafetySpec, row, parts) -> list[dict]:
+    """One entry per combination of levels of the crossed conditions ``parts`` (a subset of
+    ``spec.parts``, e.g. ("speed", "impact_angle") for a speed × angle grid), pooled over the
+    other conditions; ``row`` is an accumulator's row statistics (``SafetyCounts._row``).
+    Combinations in row-major order of ``parts``, levels in order of first appearance."""
+    unknown = [p for p in parts if p not in spec.parts]
+    if unknown:
+        raise ValueError(f"parts {unknown}: not conditions of this spec {list(spec.parts)}")
+    index = [spec.parts.index(p) for p in parts]
+    levels = [list(dict.fromkeys(lab[j] for lab in spec.labels)) for j in index]
+    combos: list[tuple] = [()]
+    for lv in levels:
+        combos = [c + (v,) for c in combos for v in lv]
+    entries = []
+    for combo in combos:
+        select = np.array([all(lab[j] == v for j, v in zip(index, combo))
+                           for lab in spec.labels] + [False])
+        entries.append({"labels": dict(zip(parts, combo)), **row(select)})
+    return entries
 
 
 @dataclasses.dataclass(frozen=True)
