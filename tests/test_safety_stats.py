@@ -34,7 +34,8 @@ def random_chunk(n, seed, weighted=False):
                                                  rng.exponential(0.2, n), 0.0),
         sliding_impulse_above_quasi_static=rng.exponential(2.0, n),
         bystander_impulse=np.where(rng.random(n) < 0.05, rng.exponential(3.0, n), 0.0),
-        hull_impulse=np.where(rng.random(n) < 0.2, rng.exponential(1.0, n), 0.0),
+        hull_contact_time=np.where(rng.random(n) < 0.2, rng.exponential(1.0, n), 0.0),
+        bystander_collisions=np.where(rng.random(n) < 0.05, rng.integers(1, 3, n), 0),
         frozen_time=rng.exponential(0.5, n), group=rng.integers(-1, len(LABELS), n),
         weight=rng.exponential(1.0, n) if weighted else None)
 
@@ -118,6 +119,13 @@ def test_chunked_equals_unchunked_and_merge_equals_update(weighted):
     x = data.events(SPEC)
     transient = (data.peak_force > 260.0) | (data.time_above_transient > 0)
     np.testing.assert_array_equal(x[:, EVENTS.index("transient")], transient)
+    for event, expected in (("quasi_static", data.time_above_quasi_static > 0.5),
+                            ("sliding", data.sliding_time_above_quasi_static > 0),
+                            ("bystander", data.bystander_collisions > 0),
+                            ("hull", data.hull_contact_time > 0),
+                            ("frozen", data.frozen_time > 1.0)):
+        assert 0 < expected.sum() < expected.size, event  # the data exercise both outcomes
+        np.testing.assert_array_equal(x[:, EVENTS.index(event)], expected, err_msg=event)
     for b, entry in enumerate(res["groups"]):
         sel = data.group == b
         assert entry["labels"] == dict(zip(SPEC.parts, LABELS[b]))
@@ -169,7 +177,8 @@ def gaussian_tail_chunk(x, w):
                        impulse_above_transient=np.maximum(x - 3.0, 0.0),
                        sliding_time_above_quasi_static=zero,
                        sliding_impulse_above_quasi_static=zero,
-                       bystander_impulse=zero, hull_impulse=zero, frozen_time=zero,
+                       bystander_impulse=zero, hull_contact_time=zero,
+                       bystander_collisions=zero, frozen_time=zero,
                        group=np.zeros(x.shape, int), weight=w)
 
 
@@ -257,7 +266,7 @@ def test_paired_counts_stream():
     ({"group": np.full(5, -2)}, r"group = -2 is outside the allowed range \[-1, B\)"),
     ({"weight": -np.ones(5)}, r"weight = -1.0 is outside the allowed range \[0, inf\)"),
     ({"frozen_time": np.zeros(4)}, r"frozen_time: expected shape \(5,\)"),
-    ({"hull_impulse": np.full(5, np.nan)}, r"hull_impulse: non-finite value nan"),
+    ({"hull_contact_time": np.full(5, np.nan)}, r"hull_contact_time: non-finite value nan"),
     ({"group": np.zeros(5)}, r"group: expected integer bins")])
 def test_bad_chunks_refused(change, match):
     with pytest.raises(ValueError, match=match):

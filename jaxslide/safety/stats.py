@@ -23,14 +23,13 @@ ISO/TS 15066 Annex A are the only body region the model contacts, SPEC §6):
   phase, the part of the contact the sliding DS regulates (after the force settled, or from
   0.5 s after the onset where it never did; :mod:`jaxslide.metrics`):
   ``sliding_time_above_quasi_static > 0``.
-- ``bystander``: any contact with a bystander (a pedestrian other than the one the scenario
-  aims at): ``bystander_impulse > contact_impulse``.
-- ``hull``: any contact on the rigid, unsensed hull: ``hull_impulse > contact_impulse``.
+- ``bystander``: a contact episode (above the metrics' ``event_force``, 5 N) with a
+  bystander, a pedestrian other than the one the scenario aims at:
+  ``bystander_collisions > 0``.
+- ``hull``: more than ``event_force`` on the rigid, unsensed hull in some control period:
+  ``hull_contact_time > 0``. (Not the smooth ``hull_impulse``: its arc weight leaks a small
+  share of every bumper contact into it, a few N·s over a long sliding contact.)
 - ``frozen``: the robot froze: ``frozen_time > frozen_threshold``.
-
-The default ``contact_impulse`` (0.025 N·s) is the metrics' ``event_force`` (5 N) held for
-one 5 ms control period: the smallest impulse of a contact episode that the metrics count,
-above the residue of the smoothed contact onset.
 
 Intervals:
 
@@ -65,9 +64,6 @@ from jaxslide.model.params import ISO_LOWER_LEG_TRANSIENT_LIMIT
 CONFIDENCE = 0.95
 #: ISO/TS 15066: a contact longer than this is quasi-static [s].
 QUASI_STATIC_GRACE = 0.5
-#: Smallest impulse counted as a contact with a bystander or the hull [N·s]
-#: (the metrics' event_force, 5 N, over one 5 ms control period).
-CONTACT_IMPULSE = 0.025
 #: Frozen time above which a scenario counts as frozen [s].
 FROZEN_THRESHOLD = 1.0
 #: Default peak-force histogram: 5 N bins from 0 to 1000 N (plus one overflow bin) [N].
@@ -79,12 +75,16 @@ EVENTS = ("transient", "quasi_static", "sliding", "bystander", "hull", "frozen")
 QUANTITIES = ("time_above_quasi_static", "impulse_above_quasi_static",
               "time_above_transient", "impulse_above_transient",
               "sliding_time_above_quasi_static", "sliding_impulse_above_quasi_static",
-              "bystander_impulse", "hull_impulse", "frozen_time")
+              "bystander_impulse", "hull_contact_time", "frozen_time")
 #: Units of QUANTITIES.
 QUANTITY_UNITS = {"time_above_quasi_static": "s", "impulse_above_quasi_static": "N·s",
                   "time_above_transient": "s", "impulse_above_transient": "N·s",
                   "sliding_time_above_quasi_static": "s",
-                  "sliding_impulse_above_quasi_static": "N·s", "bystander_impulse": "N·s", "hull_impulse": "N·s", "frozen_time": "s"}
+                  "sliding_impulse_above_quasi_static": "N·s", "bystander_impulse": "N·s",
+                  "hull_contact_time": "s", "frozen_time": "s"}
+#: The Metrics fields a SafetyChunk holds: the peak force, the bystanders' contact episodes
+#: and the QUANTITIES.
+INPUTS = ("peak_force", "bystander_collisions") + QUANTITIES
 
 
 # --------------------------------------------------------------------------- intervals
@@ -220,8 +220,7 @@ class SafetySpec:
 
     labels: (B,) the groups' labels (tuples for a crossed grouping);  parts: names of the
     crossed conditions, one per entry of a tuple label (() for a plain grouping);
-    transient_limit [N];  quasi_static_grace [s];  contact_impulse [N·s];
-    frozen_threshold [s] (module doc);  peak_edges: (H + 1,) increasing histogram edges of the
+    transient_limit [N];  quasi_static_grace [s];  frozen_threshold [s] (module doc);  peak_edges: (H + 1,) increasing histogram edges of the
     peak force [N] (bin h holds edges[h] <= f < edges[h + 1]; below edges[0] counts in bin 0,
     at or above edges[-1] in an overflow bin H);  confidence: of every interval.
     """
@@ -230,7 +229,6 @@ class SafetySpec:
     parts: tuple = ()
     transient_limit: float = ISO_LOWER_LEG_TRANSIENT_LIMIT
     quasi_static_grace: float = QUASI_STATIC_GRACE
-    contact_impulse: float = CONTACT_IMPULSE
     frozen_threshold: float = FROZEN_THRESHOLD
     peak_edges: tuple = PEAK_FORCE_EDGES
     confidence: float = CONFIDENCE
@@ -238,8 +236,7 @@ class SafetySpec:
     def __post_init__(self):
         if len(self.labels) < 1:
             raise ValueError("labels = (): at least one group is needed")
-        for name in ("transient_limit", "quasi_static_grace", "contact_impulse",
-                     "frozen_threshold"):
+        for name in ("transient_limit", "quasi_static_grace", "frozen_threshold"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
                 raise ValueError(f"{name} = {value!r} is outside the allowed range [0, inf)")
@@ -272,7 +269,8 @@ class SafetySpec:
 class SafetyChunk:
     """One chunk of n scenarios' results (host NumPy arrays, all of shape (n,)).
 
-    peak_force [N] and the QUANTITIES (Metrics fields of the same names and units);
+    The INPUTS: peak_force [N], bystander_collisions [-] and the QUANTITIES (Metrics fields
+    of the same names and units);
     group: int bin of each scenario in the spec's labels (-1: in no group; it counts in the
     overall figures only);  weight: importance weights p/q >= 0 (up to a common constant),
     or None for plain sampling (weight 1).
@@ -286,13 +284,14 @@ class SafetyChunk:
     sliding_time_above_quasi_static: np.ndarray
     sliding_impulse_above_quasi_static: np.ndarray
     bystander_impulse: np.ndarray
-    hull_impulse: np.ndarray
+    hull_contact_time: np.ndarray
+    bystander_collisions: np.ndarray
     frozen_time: np.ndarray
     group: np.ndarray
     weight: np.ndarray | None = None
 
     def __post_init__(self):
-        names = ("peak_force",) + QUANTITIES
+        names = INPUTS
         n = None
         for name in names + ("group", "weight"):
             value = getattr(self, name)
@@ -326,8 +325,7 @@ class SafetyChunk:
         """From a :class:`jaxslide.metrics.Metrics` of a chunk (or any object with those
         fields), the group index of each scenario (:attr:`Grouping.index`) and optional
         importance weights."""
-        fields = {name: np.asarray(getattr(metrics, name)) for name in ("peak_force",)
-                  + QUANTITIES}
+        fields = {name: np.asarray(getattr(metrics, name)) for name in INPUTS}
         return cls(**fields, group=np.asarray(group),
                    weight=None if weight is None else np.asarray(weight))
 
@@ -340,8 +338,8 @@ class SafetyChunk:
             (self.peak_force > spec.transient_limit) | (self.time_above_transient > 0),
             self.time_above_quasi_static > spec.quasi_static_grace,
             self.sliding_time_above_quasi_static > 0,
-            self.bystander_impulse > spec.contact_impulse,
-            self.hull_impulse > spec.contact_impulse,
+            self.bystander_collisions > 0,
+            self.hull_contact_time > 0,
             self.frozen_time > spec.frozen_threshold], axis=1)
 
     def quantities(self) -> np.ndarray:
@@ -520,8 +518,8 @@ def _definitions(spec: SafetySpec) -> dict[str, str]:
     return {"transient": f"peak_force > {spec.transient_limit} N or time_above_transient > 0",
             "quasi_static": f"time_above_quasi_static > {spec.quasi_static_grace} s",
             "sliding": "sliding_time_above_quasi_static > 0 s",
-            "bystander": f"bystander_impulse > {spec.contact_impulse} N·s",
-            "hull": f"hull_impulse > {spec.contact_impulse} N·s",
+            "bystander": "bystander_collisions > 0",
+            "hull": "hull_contact_time > 0 s",
             "frozen": f"frozen_time > {spec.frozen_threshold} s"}
 
 
