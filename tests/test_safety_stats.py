@@ -167,6 +167,23 @@ def test_unit_weights_give_the_plain_fractions():
         assert res["weighted"]["events"][e]["se"] == pytest.approx(
             np.sqrt(p * (1 - p) / 200), rel=1e-9)
     assert res["weighted"]["ess"] == pytest.approx(200.0)
+    # with unit weights the effective counts are the counts: Clopper-Pearson exactly
+    for e in EVENTS:
+        w, plain = res["weighted"]["events"][e], res["events"][e]
+        assert (w["lo"], w["hi"]) == pytest.approx((plain["lo"], plain["hi"]), rel=1e-9,
+                                                   abs=1e-15)
+
+
+def test_weighted_bounds_of_an_event_never_drawn():
+    """No exceedance among weighted draws: the upper bound is Clopper-Pearson's at k = 0 with
+    n the effective sample size, 1 - (α/2)^(1/ESS), not a point at 0."""
+    data = random_chunk(300, seed=4, weighted=True)
+    none = SafetyChunk(**{**vars(data), "bystander_collisions": np.zeros(300)})
+    res = SafetyCounts.empty(SPEC).update(none).result()["overall"]["weighted"]
+    entry = res["events"]["bystander"]
+    assert entry["estimate"] == 0.0 and entry["lo"] == 0.0
+    assert entry["hi"] == pytest.approx(1 - 0.025 ** (1 / res["ess"]), rel=1e-9)
+    assert 0 < res["ess"] < 300
 
 
 def gaussian_tail_chunk(x, w):

@@ -68,7 +68,7 @@ def write_report(doc: dict, out) -> list[Path]:
     centres = cfg["centres"]
     fig = plt.figure(figsize=(16.5, 11.7))  # A3 landscape: one page
     grid = fig.add_gridspec(3, 3, height_ratios=[1.1, 1.0, 1.0], hspace=0.45, wspace=0.25)
-    sampling = ("importance sampling (weighted estimates, normal-approximation intervals)"
+    sampling = ("importance sampling (weighted estimates, approximate Korn–Graubard intervals)"
                 if cfg["sampling"] == "importance" else
                 f"plain sampling, exact Clopper–Pearson {cfg['confidence']:.0%} intervals")
     fig.suptitle(f"jaxslide safety: {cfg['count']:,} scenarios × {len(labels)} gain sets, "

@@ -37,13 +37,16 @@ Intervals:
 - importance sampling (weights w_i = p(x_i)/q(x_i) up to a constant, scenarios drawn from a
   proposal q): the self-normalised estimate p̂ = Σ w x / Σ w, its delta-method standard
   error se² = Σ w² (x - p̂)² / (Σ w)², the effective sample size (Σ w)² / Σ w², and the
-  normal-approximation interval p̂ ± z se clipped to [0, 1]. That interval is approximate:
-  it can under-cover when the effective sample size is small, and it collapses to a point
-  when no exceedance was drawn. Draw from a defensive mixture q = α p + (1 - α) q' (Hesterberg,
-  Technometrics 37, 1995), which bounds the weights by 1/α: with a proposal q' alone that
-  leaves the bulk of p uncovered, Σ w is carried by a few draws and the self-normalised
-  estimate is far off while its standard error looks small. It is not a Clopper–Pearson bound; check it against plain
-  sampling where both are feasible (issue 18);
+  Korn–Graubard interval: the Clopper–Pearson interval evaluated at the effective counts
+  n* = p̂ (1 - p̂) / se², k* = p̂ n* (n* the Kish effective sample size where p̂ is 0 or 1;
+  Korn & Graubard, Survey Methodology 24, 1998), so that an
+  event never drawn still gets an upper bound, 1 - (α/2)^(1/n*). It is approximate: its
+  coverage rests on se, which can be poor when few draws carry the weight. Draw from a
+  defensive mixture q = α p + (1 - α) q' (Hesterberg, Technometrics 37, 1995), which bounds
+  the weights by 1/α: with a proposal q' alone that leaves the bulk of p uncovered, Σ w is
+  carried by a few draws and the self-normalised estimate is far off while its standard
+  error looks small. Check it against plain sampling where both are feasible (README,
+  "Safety evidence");
 - two gain sets on the same scenarios: Newcombe's hybrid score interval for the difference
   of paired proportions (:func:`paired_difference`).
 """
@@ -201,9 +204,24 @@ def paired_difference(n11, n10, n01, n00, confidence: float = CONFIDENCE):
     return delta[()], np.maximum(lo, -1.0)[()], np.minimum(hi, 1.0)[()]
 
 
-def _normal_interval(estimate, se, confidence):
-    z = sps.norm.ppf(0.5 + confidence / 2)
-    return np.clip(estimate - z * se, 0.0, 1.0), np.clip(estimate + z * se, 0.0, 1.0)
+def korn_graubard(estimate, se, ess, confidence: float = CONFIDENCE):
+    """Clopper–Pearson bounds at the effective counts of a weighted estimate (module doc).
+
+    estimate, se: (E,) self-normalised fractions and their standard errors;  ess: Kish's
+    effective sample size. Returns (lo, hi), (E,). Unlike Korn and Graubard's survey
+    setting, n* is not capped at the number of draws: a proposal that puts more draws where
+    the event happens is meant to estimate it better than that many plain draws."""
+    estimate, se = np.asarray(estimate, float), np.asarray(se, float)
+    inner = (estimate > 0) & (estimate < 1) & (se > 0)
+    n_star = np.where(inner, estimate * (1 - estimate) / np.where(inner, se * se, 1.0), ess)
+    n_star = np.maximum(n_star, 1.0)
+    k = estimate * n_star
+    alpha = 1.0 - _check_confidence(confidence)
+    lo = np.where(estimate <= 0, 0.0,
+                  sps.beta.ppf(alpha / 2, np.maximum(k, 1e-300), n_star - k + 1))
+    hi = np.where(estimate >= 1, 1.0,
+                  sps.beta.ppf(1 - alpha / 2, k + 1, np.maximum(n_star - k, 1e-300)))
+    return lo, hi
 
 
 # --------------------------------------------------------------------------- inputs
@@ -479,14 +497,16 @@ class SafetyCounts:
         # Σ w² (x - p)² = Σ w² x - 2 p Σ w² x + p² Σ w²  (x² = x)
         se = np.sqrt(np.maximum(self.w2_events[select].sum(0) * (1 - 2 * p) + p * p * sw2,
                                 0.0)) / sw
-        lo, hi = _normal_interval(p, se, conf)
+        ess = sw * sw / sw2
+        lo, hi = korn_graubard(p, se, ess, conf)
         m = self.w_sums[select].sum(0) / sw
         m_se = np.sqrt(np.maximum(self.w2_squares[select].sum(0)
                                   - 2 * m * self.w2_sums[select].sum(0) + m * m * sw2,
                                   0.0)) / sw
         tail = np.cumsum(self.w_histogram[select].sum(0)[::-1])[::-1] / sw
-        return {"sum_weights": float(sw), "ess": float(sw * sw / sw2),
-                "interval": "normal approximation (delta method), not exact",
+        return {"sum_weights": float(sw), "ess": float(ess),
+                "interval": "Korn-Graubard (Clopper-Pearson at the effective counts), "
+                            "approximate",
                 "events": {e: {"estimate": float(p[i]), "se": float(se[i]),
                                "lo": float(lo[i]), "hi": float(hi[i])}
                            for i, e in enumerate(EVENTS)},
