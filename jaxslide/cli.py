@@ -498,10 +498,14 @@ def _safety(args) -> int:
                 for e in TABLE_EVENTS}}
             for label, r in doc["results"].items()]
     print(grouping.format_columns(rows, ["gain set", "n"] + list(TABLE_EVENTS.values())))
-    for d in doc["differences"]:
-        e = d["overall"]["events"]["transient"]
-        print(f"{d['a']} - {d['b']}: peak > 260 N difference {e['difference']:+.2e} "
-              f"[{e['lo']:+.1e}, {e['hi']:+.1e}] (paired)")
+    if doc["differences"]:
+        print("differences A - B on the same scenarios [Newcombe's paired bounds]:")
+        rows = [{"A - B": f"{d['a']} - {d['b']}",
+                 **{TABLE_EVENTS[e]: "{:+.2e} [{:+.1e}, {:+.1e}]".format(
+                     *(d["overall"]["events"][e][k] for k in ("difference", "lo", "hi")))
+                    for e in TABLE_EVENTS}}
+                for d in doc["differences"]]
+        print(grouping.format_columns(rows, ["A - B"] + list(TABLE_EVENTS.values())))
     print(f"{doc['rollouts']:,} rollouts in {doc['seconds']:.1f} s")
     for path in [Path(args.out) / safety.RESULT] + [Path(p) for p in doc["files"]]:
         print(f"wrote {path}")

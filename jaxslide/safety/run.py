@@ -388,14 +388,23 @@ def run_safety(run: RunConfig, sets: list[GainSet], settings: SafetySettings, ou
     return doc
 
 
-def _trim(result: dict) -> dict:
-    """A SafetyCounts.result() without the per-group histograms (kept overall and in the
-    marginals): 4 conditions crossed make ~10² groups of 200 bins each."""
-    for entry in result["groups"]:
+def _trim_entries(entries, keep_tail: bool) -> list:
+    for entry in entries:
         if "peak_force" in entry:
-            entry["peak_force"] = {"max": entry["peak_force"]["max"]}
-        if "weighted" in entry:
+            pf = entry["peak_force"]
+            entry["peak_force"] = ({"max": pf["max"], "tail": pf["tail"]} if keep_tail
+                                   else {"max": pf["max"]})
+        if "weighted" in entry and not keep_tail:
             entry["weighted"].pop("peak_force_tail", None)
+    return entries
+
+
+def _trim(result: dict) -> dict:
+    """A SafetyCounts.result() with the peak-force histogram overall only: the marginals
+    keep its tail, the ~10² groups of 4 crossed conditions only the largest peak."""
+    _trim_entries(result["groups"], keep_tail=False)
+    for entries in result["marginals"].values():
+        _trim_entries(entries, keep_tail=True)
     return result
 
 
@@ -405,9 +414,12 @@ def _document(run, sets, settings, state, spec, probe, source, device) -> dict[s
     results = {}
     for s, c, w in zip(sets, state.counts, state.worst):
         results[s.label] = {**_trim(c.result()),
-                            "speed_angle": c.pooled(("speed", "impact_angle")),
+                            "speed_angle": _trim_entries(c.pooled(("speed", "impact_angle")),
+                                                         keep_tail=False),
                             "worst": w.entries()}
-    differences = [{"a": sets[i].label, "b": sets[j].label, **p.result()}
+    # per pair overall and per condition; the per-group tables stay in the checkpoint
+    differences = [{"a": sets[i].label, "b": sets[j].label,
+                    **{k: v for k, v in p.result().items() if k != "groups"}}
                    for (i, j), p in state.pairs.items()]
     return {
         "config": {"source": source, "scenarios": dataclasses.asdict(run.scenarios),
