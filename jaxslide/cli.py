@@ -321,7 +321,8 @@ def _tune(args) -> int:
     from jaxslide.config import load_tune_config, with_overrides
     from jaxslide.tune.tuner import tune
 
-    config = with_overrides(load_tune_config(args.config), method=args.method, steps=args.steps)
+    config = with_overrides(load_tune_config(args.config), method=args.method, steps=args.steps,
+                            hard_set=args.hard_set)
     if args.mjcf is not None:
         run = dataclasses.replace(config.run, sim=_with_mjcf(config.run.sim, args.mjcf))
         config = dataclasses.replace(config, run=run,
@@ -351,6 +352,9 @@ def _add_tune_parser(sub):
     tu.add_argument("--out", required=True, help="output directory")
     tu.add_argument("--method", choices=METHODS, help="override tune.method")
     tu.add_argument("--steps", type=int, help="override tune.steps")
+    tu.add_argument("--hard-set", metavar="FILE",
+                    help="override tune.hard_set: add the scenarios of FILE (worst.json of "
+                         "jaxslide falsify) to every training batch")
     tu.add_argument("--resume", action="store_true",
                     help="continue from DIR/checkpoint.npz (same config)")
     tu.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -616,6 +620,8 @@ def build_parser() -> argparse.ArgumentParser:
     from jaxslide.identify import sensor as identify_sensor
     identify_plant.add_parser(cal_sub)
     identify_sensor.add_parser(cal_sub)
+    from jaxslide.safety import falsify
+    falsify.add_parser(sub)
     return parser
 
 

@@ -55,6 +55,9 @@ class TuneSettings:
         :func:`jaxslide.tune.tuner.screen_start`)
     patience, tolerance: stop once the best held-out objective has not improved by more than
         ``tolerance`` (relative) over ``patience`` evaluations in a row (0: run all steps)
+    hard_set: a hard-set file (``worst.json`` of ``jaxslide falsify``; in a config file
+        relative to its folder) whose scenarios are added to every training minibatch
+        (:func:`jaxslide.tune.streams.minibatch`); "": none
     """
 
     method: str = "adam"
@@ -74,6 +77,7 @@ class TuneSettings:
     screen: int = 0
     patience: int = 0
     tolerance: float = 1e-3
+    hard_set: str = ""
 
 
 #: Ranges of the numbers of ``[tune.plants]``.
@@ -174,6 +178,7 @@ class TuneConfig:
     settings: TuneSettings = TuneSettings()
     objective: Objective = Objective()
     plants: TunePlants | None = None  # [tune.plants]; None: the run's plant only
+    hard_set: tuple | None = None  # the checked scenarios of settings.hard_set (read_hard_set)
     source: dict = dataclasses.field(default_factory=dict)  # the config as read
 
 
@@ -186,6 +191,11 @@ def settings_kwargs(table: dict[str, Any], planner: str = "linear_ds") -> dict[s
     for name, value in table.items():
         if name in TUNE_CHOICES:
             kwargs[name] = check_choice("tune", name, value, TUNE_CHOICES[name])
+        elif name == "hard_set":
+            if not isinstance(value, str) or not value:
+                raise ConfigError(f"tune.hard_set: expected the path of a hard-set file "
+                                  f"(worst.json of jaxslide falsify), got {value!r}")
+            kwargs[name] = value
         elif name == "gains":
             if not isinstance(value, (list, tuple)):
                 raise ConfigError(f"tune.gains: expected a list of names, got {value!r}")
@@ -218,6 +228,29 @@ def objective_from_dict(table: dict[str, Any]) -> Objective:
     return Objective(**kwargs)
 
 
+def with_hard_set(config: TuneConfig, path: str, base: str | Path = ".") -> TuneConfig:
+    """``config`` with the hard set of ``path`` (relative to ``base``) read and checked
+    (:func:`jaxslide.safety.falsify.read_hard_set`): its scenarios must have as many
+    pedestrians as the config's collision scenarios (1 + bystanders)."""
+    from jaxslide.safety.falsify import read_hard_set
+
+    resolved = Path(path) if Path(path).is_absolute() else Path(base) / path
+    try:
+        entries = read_hard_set(resolved)
+    except ConfigError as e:
+        raise ConfigError(f"tune.hard_set: {e}") from None
+    sc = config.run.scenarios
+    if sc.family != "collision":
+        raise ConfigError(f"tune.hard_set = {path!r}: hard sets are collision scenarios; the "
+                          f"config has scenarios.family = {sc.family!r} (allowed: 'collision')")
+    if 1 + entries[0]["bystanders"] != 1 + sc.bystanders:
+        raise ConfigError(f"tune.hard_set = {path!r}: its scenarios have "
+                          f"{entries[0]['bystanders']} bystanders, the config's "
+                          f"scenarios.bystanders = {sc.bystanders} (allowed: the same count)")
+    settings = dataclasses.replace(config.settings, hard_set=str(resolved))
+    return dataclasses.replace(config, settings=settings, hard_set=entries)
+
+
 def tune_config_from_dict(table: dict[str, Any], base: str | Path = ".") -> TuneConfig:
     """The tune config of a whole file's top-level table (``source`` left empty). base: the
     folder relative file paths in it are taken from."""
@@ -234,9 +267,12 @@ def tune_config_from_dict(table: dict[str, Any], base: str | Path = ".") -> Tune
                           f"the sliding_ds gains")
     objective = objective_from_dict(objective_table)
     plants = None if plants_table is None else plants_from_dict(plants_table, base, objective)
-    return TuneConfig(run=run,
-                      settings=TuneSettings(**settings_kwargs(tune_table, run.sim.planner)),
-                      objective=objective, plants=plants)
+    config = TuneConfig(run=run,
+                        settings=TuneSettings(**settings_kwargs(tune_table, run.sim.planner)),
+                        objective=objective, plants=plants)
+    if config.settings.hard_set:
+        config = with_hard_set(config, config.settings.hard_set, base)
+    return config
 
 
 def load_tune_config(path) -> TuneConfig:
@@ -255,6 +291,11 @@ def with_overrides(config: TuneConfig, **settings) -> TuneConfig:
         return config
     try:
         kwargs = settings_kwargs(given, config.run.sim.planner)
+        hard_set = kwargs.pop("hard_set", None)
+        config = dataclasses.replace(config,
+                                     settings=dataclasses.replace(config.settings, **kwargs))
+        if hard_set is not None:  # relative to the working folder
+            config = with_hard_set(config, hard_set)
     except ConfigError as e:
         raise ConfigError(f"command-line override: {e}") from None
-    return dataclasses.replace(config, settings=dataclasses.replace(config.settings, **kwargs))
+    return config

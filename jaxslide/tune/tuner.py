@@ -160,7 +160,9 @@ def tune(config: TuneConfig, out, resume: bool = False, progress: bool = True,
     optimizer = make_optimizer(config, population_value)
     # A rollout is one scenario on one plant ([tune.plants]: every scenario on each plant).
     plants = 1 if config.plants is None else config.plants.count
-    per_step = config.run.scenarios.count * optimizer.candidates * plants
+    # A minibatch is the config's count plus the hard set's scenarios ([tune] hard_set).
+    batch = config.run.scenarios.count + len(config.hard_set or ())
+    per_step = batch * optimizer.candidates * plants
     checkpoint = out / "checkpoint.npz"
     z_config, screened = z0, None
     if s.screen and not (resume and checkpoint.is_file()):
