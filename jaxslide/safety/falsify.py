@@ -455,7 +455,7 @@ class SearchSettings:
 
     restarts: int = 8
     steps: int = 20
-    learning_rate: float = 0.3
+    learning_rate: float = 1.0
     seed: int = 0
 
 
