@@ -47,8 +47,8 @@ parameter. Bystanders have the searched type, the table's stance (no jitter) and
 
 **The unconstrained space.** Each parameter is ``lo + (hi - lo) σ(z)`` (σ the logistic
 function; :func:`from_unconstrained`, inverse :func:`to_unconstrained`): every z is inside the
-box, and a maximum on a bound is approached as z → ±∞ (the search stops within
-:data:`BOUND_MARGIN`-ish of it after its steps).
+box, and a maximum on a bound is approached as z → ±∞ (Adam moves z by about its step per
+iteration, so a bound is reached to within a fraction e^(-|z|) of the range).
 
 **Objectives** (:data:`OBJECTIVES`, maximised; :func:`objective_of`):
 
