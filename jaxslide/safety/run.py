@@ -382,7 +382,7 @@ def run_safety(run: RunConfig, sets: list[GainSet], settings: SafetySettings, ou
         bar.set_postfix_str(f"{sets[0].label}: transient {first['fraction']:.2e}")
     bar.close()
     doc = _document(run, sets, settings, state, spec, probe, source, device_summary())
-    (out / RESULT).with_suffix(".tmp").write_text(json.dumps(doc, indent=1))
+    (out / RESULT).with_suffix(".tmp").write_text(json.dumps(doc))
     (out / RESULT).with_suffix(".tmp").replace(out / RESULT)
     doc["files"] = [str(p) for p in report.write_report(doc, out)]
     return doc
@@ -392,7 +392,10 @@ def _trim_entries(entries, keep_tail: bool) -> list:
     for entry in entries:
         if "peak_force" in entry:
             pf = entry["peak_force"]
-            entry["peak_force"] = ({"max": pf["max"], "tail": pf["tail"]} if keep_tail
+            tail = np.asarray(pf["tail"])
+            last = int(np.flatnonzero(tail)[-1]) + 1 if tail.any() else 0
+            # the tail from edge 0 up to the last edge below the largest peak (zero after)
+            entry["peak_force"] = ({"max": pf["max"], "tail": pf["tail"][:last]} if keep_tail
                                    else {"max": pf["max"]})
         if "weighted" in entry and not keep_tail:
             entry["weighted"].pop("peak_force_tail", None)
