@@ -134,18 +134,24 @@ def test_streamed_run_counts_the_chunks_it_simulated(tmp_path):
 
 
 def test_resume_extends_a_run_to_the_same_counts(tmp_path):
-    """8 scenarios, then --resume to 12, equals 12 at once; another gain set is refused."""
+    """6 scenarios in chunks of 4 (the second chunk half counted), then --resume to 12,
+    equals 12 at once; a smaller count and another gain set are refused."""
     run = small_run(seed=4)
     sets = safety.gain_sets(["paper"], SimParams())
     whole = safety.run_safety(run, sets, safety.SafetySettings(count=12, chunk=4,
                                                                horizon=HORIZON),
                               tmp_path / "whole", progress=False)
-    safety.run_safety(run, sets, safety.SafetySettings(count=8, chunk=4, horizon=HORIZON),
+    safety.run_safety(run, sets, safety.SafetySettings(count=6, chunk=4, horizon=HORIZON),
                       tmp_path / "part", progress=False)
+    with pytest.raises(ConfigError, match="--count = 5 is below the 6 scenarios"):
+        safety.run_safety(run, sets, safety.SafetySettings(count=5, chunk=4,
+                                                           horizon=HORIZON),
+                          tmp_path / "part", resume=True, progress=False)
     resumed = safety.run_safety(run, sets, safety.SafetySettings(count=12, chunk=4,
                                                                  horizon=HORIZON),
                                 tmp_path / "part", resume=True, progress=False)
     a, b = whole["results"]["paper"], resumed["results"]["paper"]
+    assert a["overall"]["n"] == b["overall"]["n"] == 12
     assert a["overall"]["events"] == b["overall"]["events"]
     assert a["worst"] == b["worst"]
     np.testing.assert_allclose(a["overall"]["exposure"]["impulse_above_transient"]["sum"],

@@ -185,10 +185,6 @@ class SafetySettings:
             raise ConfigError(f"--horizon = {self.horizon} is outside the allowed range "
                               f"(0, 120] s")
 
-    @property
-    def chunks(self) -> int:
-        return -(-self.count // self.chunk)
-
 
 def default_size(platform: str) -> tuple[int, int]:
     """(count, chunk) defaults of a platform: the GPU's for gpu/cuda/rocm, else the CPU's."""
@@ -227,12 +223,14 @@ class Worst:
         return cls(np.zeros(0), np.zeros(0, int), np.zeros(0, int), np.zeros(0), np.zeros(0),
                    np.zeros(0, int), np.zeros(0, int))
 
-    def update(self, peak, chunk: int, scenarios: Scenarios, n: int) -> Worst:
-        new = Worst(np.asarray(peak[:n], float), np.full(n, chunk), np.arange(n),
-                    np.asarray(scenarios.nominal_speed[:n], float),
-                    np.asarray(scenarios.impact_angle[:n], float),
-                    np.asarray(scenarios.behaviour[:n], int),
-                    np.asarray(scenarios.ped_type[:n, 0], int))
+    def update(self, peak, chunk: int, scenarios: Scenarios, rows: slice) -> Worst:
+        """Fold in the scenarios ``rows`` of chunk ``chunk`` (``peak``: their peak forces)."""
+        index = np.arange(rows.start, rows.stop)
+        new = Worst(np.asarray(peak, float), np.full(index.size, chunk), index,
+                    np.asarray(scenarios.nominal_speed[rows], float),
+                    np.asarray(scenarios.impact_angle[rows], float),
+                    np.asarray(scenarios.behaviour[rows], int),
+                    np.asarray(scenarios.ped_type[rows, 0], int))
         both = {f.name: np.concatenate([getattr(self, f.name), getattr(new, f.name)])
                 for f in dataclasses.fields(self)}
         # largest peak first; ties by stream order, so the result does not depend on chunking
@@ -262,12 +260,13 @@ def _counts_from(spec: SafetySpec, arrays: dict) -> SafetyCounts:
 @dataclasses.dataclass
 class SafetyState:
     """Everything a run accumulates: per set its counts and worst collisions, per pair of
-    sets (i < j, in --gains order) the paired tables, and the next chunk to run."""
+    sets (i < j, in --gains order) the paired tables, and how many scenarios of the stream
+    are counted (the first ``done``)."""
 
     counts: list[SafetyCounts]
     worst: list[Worst]
     pairs: dict[tuple[int, int], PairedCounts]
-    next_chunk: int = 0
+    done: int = 0
     seconds: float = 0.0
 
     @classmethod
@@ -284,7 +283,7 @@ class SafetyState:
 
     def save(self, path: Path, fingerprint: str, settings: SafetySettings) -> None:
         save_checkpoint(path, self.tree(), {
-            "fingerprint": fingerprint, "next_chunk": self.next_chunk, "seconds": self.seconds,
+            "fingerprint": fingerprint, "done": self.done, "seconds": self.seconds,
             "count": settings.count, "worst_sizes": [int(w.peak.size) for w in self.worst]})
 
     @classmethod
@@ -312,16 +311,16 @@ class SafetyState:
                     [Worst(**w) for w in tree["worst"]],
                     {tuple(int(x) for x in k.split("-")): PairedCounts(spec, v)
                      for k, v in tree["pairs"].items()},
-                    next_chunk=int(meta["next_chunk"]), seconds=float(meta["seconds"]))
+                    done=int(meta["done"]), seconds=float(meta["seconds"]))
         return state
 
 
 # --------------------------------------------------------------------------- the run
 
-def _chunk_results(metrics, group, weight, n: int) -> SafetyChunk:
-    take = lambda x: np.asarray(x)[:n]  # noqa: E731
-    return SafetyChunk.from_metrics(jax.tree_util.tree_map(take, metrics), group[:n],
-                                    None if weight is None else weight[:n])
+def _chunk_results(metrics, group, weight, rows: slice) -> SafetyChunk:
+    take = lambda x: np.asarray(x)[rows]  # noqa: E731
+    return SafetyChunk.from_metrics(jax.tree_util.tree_map(take, metrics), group[rows],
+                                    None if weight is None else weight[rows])
 
 
 def run_safety(run: RunConfig, sets: list[GainSet], settings: SafetySettings, out,
@@ -350,34 +349,40 @@ def run_safety(run: RunConfig, sets: list[GainSet], settings: SafetySettings, ou
         if not checkpoint.is_file():
             raise FileNotFoundError(f"--resume: no checkpoint {checkpoint}")
         state = SafetyState.load(checkpoint, spec, len(sets), paired, fingerprint)
+        if settings.count < state.done:
+            raise ConfigError(f"--count = {settings.count} is below the {state.done} "
+                              f"scenarios {checkpoint} has counted (allowed: at least "
+                              f"{state.done} with --resume)")
     else:
         state = SafetyState.empty(spec, len(sets), paired)
-    done = min(state.next_chunk * settings.chunk, settings.count)
-    bar = tqdm(total=settings.count, initial=done, disable=not progress, unit="scenario",
-               desc="safety", dynamic_ncols=True)
+    bar = tqdm(total=settings.count, initial=state.done, disable=not progress,
+               unit="scenario", desc="safety", dynamic_ncols=True)
     start = time.perf_counter() - state.seconds
-    chunk = state.next_chunk
+    # Chunk c holds stream scenarios [c·chunk, (c+1)·chunk); a run that stopped inside a
+    # chunk (its count not a multiple of the chunk) resumes inside it.
+    chunk = state.done // settings.chunk
     pending = draw_chunk(run.scenarios, chunk, settings.chunk, settings.proposal) \
-        if chunk < settings.chunks else None
-    while chunk < settings.chunks:
+        if state.done < settings.count else None
+    while state.done < settings.count:
         scenarios, weight = pending
-        n = min(settings.chunk, settings.count - chunk * settings.chunk)
+        offset = chunk * settings.chunk
+        rows = slice(state.done - offset, min(settings.chunk, settings.count - offset))
         results = [simulate(s.params, scenarios, sim).metrics for s in sets]  # dispatched
         group = safety_grouping(scenarios, run.scenarios).index
         # draw the next chunk on the host while the devices run this one
         pending = draw_chunk(run.scenarios, chunk + 1, settings.chunk, settings.proposal) \
-            if chunk + 1 < settings.chunks else None
-        chunks = [_chunk_results(jax.device_get(m), group, weight, n) for m in results]
+            if offset + settings.chunk < settings.count else None
+        chunks = [_chunk_results(jax.device_get(m), group, weight, rows) for m in results]
         for k, c in enumerate(chunks):
             state.counts[k] = state.counts[k].update(c)
-            state.worst[k] = state.worst[k].update(c.peak_force, chunk, scenarios, n)
+            state.worst[k] = state.worst[k].update(c.peak_force, chunk, scenarios, rows)
         for (i, j), p in state.pairs.items():
             state.pairs[(i, j)] = p.update(chunks[i], chunks[j])
         chunk += 1
-        state.next_chunk = chunk
+        state.done = offset + rows.stop
         state.seconds = time.perf_counter() - start
         state.save(checkpoint, fingerprint, settings)
-        bar.update(n)
+        bar.update(rows.stop - rows.start)
         first = state.counts[0].result()["overall"]["events"]["transient"]
         bar.set_postfix_str(f"{sets[0].label}: transient {first['fraction']:.2e}")
     bar.close()
