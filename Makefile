@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test bench clean
+.PHONY: demo test test-slow test-all bench clean
 
 $(STAMP): pyproject.toml deploy/pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -21,8 +21,19 @@ demo: $(STAMP)
 # test_sharding, a tuning run) mark themselves as one xdist_group, which stays on one worker,
 # so each fixture is built once; a whole-file split (loadfile) left one worker on the
 # benchmark smoke tests' file long after the other was done.
+# make test skips the tests marked slow (over ~20 s each on the 2-core CPU: end-to-end runs,
+# gradient checks through long rollouts, the 2-device subprocess); make test-slow runs only
+# those, make test-all both. CI (.ci/run) runs make test, then make test-slow.
+PYTEST := $(BIN)/python -m pytest -q -n 2 --dist loadgroup --durations=25
+
 test: $(STAMP)
-	$(BIN)/python -m pytest -q -n 2 --dist loadgroup --durations=25
+	$(PYTEST) -m "not slow"
+
+test-slow: $(STAMP)
+	$(PYTEST) -m slow
+
+test-all: $(STAMP)
+	$(PYTEST)
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_sim.py --json results/bench_sim.json

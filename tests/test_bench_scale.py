@@ -5,6 +5,7 @@ one-device step."""
 import json
 
 import numpy as np
+import pytest
 
 from test_bench_smoke import run_benchmark
 
@@ -15,6 +16,7 @@ SHARDED_RTOL = 1e-4
 FIT_RTOL = 1e-9
 
 
+@pytest.mark.slow
 def test_bench_scale_smoke(tmp_path):
     out = tmp_path / "scale.json"
     proc = run_benchmark("bench_scale.py", "--count", 16, "--horizon", 0.05,

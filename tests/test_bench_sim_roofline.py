@@ -83,6 +83,7 @@ def _check_point(r, batch, steps, seconds, devices=1):
 PEAK_BANDWIDTH, PEAK_FLOPS = 2e10, 1e11
 
 
+@pytest.mark.slow
 def test_roofline_smoke_and_the_cost_per_step_does_not_depend_on_the_horizon(tmp_path):
     out = tmp_path / "roofline.json"
     proc = run_benchmark("bench_sim.py", "--roofline", "--batches", 4, "--horizon", 1.28, "--devices", 1,

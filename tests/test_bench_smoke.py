@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -27,6 +28,7 @@ def run_benchmark(script: str, *args, timeout: float = 300, drop_env=()):
                           cwd=ROOT, env=env, capture_output=True, text=True, timeout=timeout)
 
 
+@pytest.mark.slow
 def test_bench_sim_quick_writes_the_json(tmp_path):
     out = tmp_path / "bench.json"
     proc = run_benchmark("bench_sim.py", "--quick", "--json", out)
@@ -288,6 +290,7 @@ def test_bench_estimator_quick_writes_the_json(tmp_path):
     assert all(r["speedup_vs_baseline_per_sample"] > 0 for r in report["results"])
 
 
+@pytest.mark.slow
 def test_bench_tune_quick_writes_the_json(tmp_path):
     out = tmp_path / "bench_tune.json"
     proc = run_benchmark("bench_tune.py", "--quick", "--json", out)
@@ -388,6 +391,7 @@ def test_gradient_quality_clip_is_the_tuners_clipped_gradient():
     np.testing.assert_allclose(clip_mean(jac, 1.0), jac.mean(axis=0), rtol=1e-12)
 
 
+@pytest.mark.slow
 def test_gradient_quality_writes_the_json(tmp_path):
     out = tmp_path / "gq.json"
     proc = run_benchmark("gradient_quality.py", "--count", 4, "--batches", 2, "--horizon", 0.5,

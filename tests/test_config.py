@@ -307,7 +307,7 @@ def test_resolved_config_records_are_unchanged_by_the_boundary(tmp_path):
     """What tune and train record as their resolved config (config.json) is the same
     dataclasses' fields as before: a resume check compares them."""
     assert set(dataclasses.asdict(TuneSettings())) == set(ranges.TUNE) | {
-        "method", "gains", "schedule", "eval_mode"}
+        "method", "gains", "schedule", "eval_mode", "hard_set"}
     table = EstimatorTrainConfig().to_dict()
     assert json.loads(json.dumps(table)) == table
     assert set(table) == {"data", "training", "svr"}

@@ -54,6 +54,7 @@ def test_lstm_in_the_loop_equals_offline_windows():
     assert err.max() < LOOP_TOLERANCE, err.max()
 
 
+@pytest.mark.slow
 def test_gradients_flow_through_the_lstm():
     """d(metric)/d(estimator weights) and d(metric)/d(gains) with the LSTM in the loop are
     finite, and the estimator's output scale matters (non-zero)."""

@@ -37,6 +37,7 @@ def trained(tmp_path_factory):
     return out, summary
 
 
+@pytest.mark.slow
 def test_training_writes_its_outputs_and_learns(trained):
     out, summary = trained
     for name in ("lstm.npz", "svr_Fx.npz", "svr_Fy.npz", "svr_Tz.npz", "history.json",
@@ -137,6 +138,7 @@ def test_training_on_matlab_files(tmp_path, rng):
     assert (tmp_path / "out" / "lstm.npz").is_file()
 
 
+@pytest.mark.slow
 def test_evaluate_rows_and_json(trained, tmp_path):
     out, _ = trained
     splits = ds.load_splits(out / "data")
@@ -159,6 +161,7 @@ def test_evaluate_rows_and_json(trained, tmp_path):
     assert "test_fast" in text and "time/sample" in text
 
 
+@pytest.mark.slow
 def test_predict_log_pads_like_the_robot(trained, tmp_path, rng):
     out, _ = trained
     weights = lstm.load_weights(out / "lstm.npz")
@@ -212,6 +215,7 @@ def test_predict_rejects_bad_logs(tmp_path, capsys):
     assert "does not exist" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_cli_evaluate_and_experiment_with_lstm(trained, tmp_path, capsys):
     out, _ = trained
     table = tmp_path / "table.json"

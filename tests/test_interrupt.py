@@ -64,6 +64,7 @@ def test_ctrl_c_during_compilation_exits_at_once_with_one_line(config, tmp_path)
     assert "Traceback" not in err
 
 
+@pytest.mark.slow
 def test_ctrl_c_keeps_the_last_checkpoint_and_resume_finishes(config, tmp_path):
     out = tmp_path / "run"
     checkpoint = out / "checkpoint.npz"

@@ -118,6 +118,7 @@ def test_fused_shape_errors():
 
 
 @pytest.mark.parametrize("dtype", ["float32", "float64"])
+@pytest.mark.slow
 def test_closed_loop_metrics_and_gradients_equal_flax_form(dtype):
     """simulate with the fused stage against the Flax form: every metric, and
     d(loss)/d(force limit) and d(loss)/d(estimator weights) through the loop (weights in the

@@ -144,6 +144,7 @@ def experiment_a():
     return runs
 
 
+@pytest.mark.slow
 def test_mjx_and_planar_agree_on_experiment_a(experiment_a):
     p, m = experiment_a["planar"], experiment_a["mjx"]
     np.testing.assert_array_equal(np.asarray(m.settled), np.asarray(p.settled))
@@ -156,6 +157,7 @@ def test_mjx_and_planar_agree_on_experiment_a(experiment_a):
     assert np.all(np.asarray(m.mean_force) < 45.0) and np.all(np.asarray(p.mean_force) < 45.0)
 
 
+@pytest.mark.slow
 def test_the_plants_masses_reach_the_mjx_model(experiment_a):
     """The robot's mass is a traced parameter written into the model's body_mass each step: a
     rider's 73 kg makes every impact harder."""
@@ -163,6 +165,7 @@ def test_the_plants_masses_reach_the_mjx_model(experiment_a):
     assert np.all(np.asarray(ridden.peak_force) > np.asarray(light.peak_force) + 10.0)
 
 
+@pytest.mark.slow
 def test_mjx_gradient_through_an_impact_matches_central_differences():
     """d (soft force RMS, peak force) / d (F_n, M), smooth mode, float64, a 1 m/s impact: the
     forward-mode derivative against central differences of the same compiled function."""

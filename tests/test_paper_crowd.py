@@ -44,6 +44,7 @@ def report(run_dir):
     return json.loads((run_dir / "results.json").read_text())
 
 
+@pytest.mark.slow
 def test_results_hold_both_methods_and_the_papers_numbers(report):
     assert set(report["methods"]) == {"mds", "vo"}
     paper = report["paper"]
@@ -63,6 +64,7 @@ def test_results_hold_both_methods_and_the_papers_numbers(report):
     assert len(report["findings"]) == 8
 
 
+@pytest.mark.slow
 def test_each_method_ran_its_own_planner_and_gains_on_the_same_scenarios(report):
     expected = {"mds": ("modulated_ds", 45.0, ModulatedDS()),
                 "vo": ("vo_assist", 30.0, VOAssist())}
@@ -83,6 +85,7 @@ def test_each_method_ran_its_own_planner_and_gains_on_the_same_scenarios(report)
     assert mds["simulation"]["horizon"] == vo["simulation"]["horizon"] == HORIZON
 
 
+@pytest.mark.slow
 def test_summary_matches_the_per_scenario_metrics(report):
     """The summary's statistics recomputed in plain NumPy from results.json's per-scenario
     metrics (the sliding force pooled over the settled runs by the law of total variance)."""
@@ -114,6 +117,7 @@ def test_summary_matches_the_per_scenario_metrics(report):
         assert all(x <= d + 1e-6 for x, d in zip(post, dev))
 
 
+@pytest.mark.slow
 def test_plots_animation_and_run_folders(run_dir, report):
     for name in ("paths.png", "force_vs_time.png"):
         data = (run_dir / name).read_bytes()

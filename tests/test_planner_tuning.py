@@ -80,6 +80,7 @@ def _float64(tree):
             hasattr(x, "dtype") and jnp.issubdtype(x.dtype, jnp.floating)) else x, tree)
 
 
+@pytest.mark.slow
 def test_objective_gradient_through_planner_parameters_matches_central_differences():
     """d objective / d z of the modulated DS's safety margin and reactivity (and F_n) on
     crowd scenarios, smooth mode, float64: finite, informative, and equal to central
@@ -120,6 +121,7 @@ def test_sensitivity_to_planner_parameters_matches_finite_differences():
     np.testing.assert_allclose(jac, fd[:, k, 1:], rtol=FD_RTOL, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_a_tuning_run_writes_planner_json_and_renders_with_it(tmp_path):
     config = dataclasses.replace(tune_config_from_dict(MDS_TUNE), source=MDS_TUNE)
     report = tuner.tune(config, tmp_path, progress=False, log=lambda *_: None)

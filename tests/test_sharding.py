@@ -175,6 +175,7 @@ def two_devices() -> dict:
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
+@pytest.mark.slow
 def test_forward_sharded_equals_one_device(two_devices):
     r = two_devices
     assert r["devices"] == DEVICES
@@ -183,6 +184,7 @@ def test_forward_sharded_equals_one_device(two_devices):
     assert r["forward_excess"] <= SHARDED_ATOL
 
 
+@pytest.mark.slow
 def test_results_stay_sharded(two_devices):
     r = two_devices
     assert r["input_spec"] == "P('scenarios',)"
@@ -192,6 +194,7 @@ def test_results_stay_sharded(two_devices):
     assert r["collectives"] == 0
 
 
+@pytest.mark.slow
 def test_batch_not_a_multiple_of_the_devices(two_devices):
     r = two_devices
     assert r["odd_input_spec"] == "P()"  # replicated, split by simulate
@@ -199,18 +202,21 @@ def test_batch_not_a_multiple_of_the_devices(two_devices):
     assert r["odd_excess"] <= SHARDED_ATOL
 
 
+@pytest.mark.slow
 def test_gradient_sharded_equals_one_device(two_devices):
     split, plain = np.asarray(two_devices["grad_split"]), np.asarray(two_devices["grad_plain"])
     assert np.all(np.isfinite(split)) and np.any(plain != 0)
     np.testing.assert_allclose(split, plain, rtol=GRAD_RTOL, atol=GRAD_ATOL)
 
 
+@pytest.mark.slow
 def test_tuner_gradient_sharded_equals_one_device(two_devices):
     split, plain = (np.asarray(two_devices[k]) for k in ("clipped_split", "clipped_plain"))
     assert np.all(np.isfinite(split)) and np.any(plain[1:] != 0)
     np.testing.assert_allclose(split, plain, rtol=GRAD_RTOL, atol=GRAD_ATOL)
 
 
+@pytest.mark.slow
 def test_global_scenarios_single_process(two_devices):
     assert two_devices["global_same"]
     assert "multiple of 2" in two_devices["global_odd_error"]

@@ -35,6 +35,7 @@ def test_bystanders_add_a_pedestrian_axis():
     assert res.trajectory.ped_position.shape == (4, 40, 3, 2)
 
 
+@pytest.mark.slow
 def test_jit_matches_no_jit():
     sc = head_on_scenarios([1.0], approach_time=0.2)
     cfg = SimConfig(horizon=0.3)

@@ -155,6 +155,7 @@ def test_start_distance_is_from_the_planners_look_ahead_point():
     assert np.all(np.abs(np.asarray(m.progress)) < 0.01)
 
 
+@pytest.mark.slow
 def test_gradients_reach_the_planners_parameters():
     """The planner's parameters are leaves: d progress / d K of the linear DS, where the DS is
     not magnitude-limited (K |x - x*| < |ẋ_u|: K = 0.05 /s at 4.5 m against 0.5 m/s), matches

@@ -65,6 +65,7 @@ def test_sub_batches_change_nothing(monkeypatch, bystanders):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
 
 
+@pytest.mark.slow
 def test_sub_batched_gradient_matches(monkeypatch):
     sc = generate_scenarios(ScenarioConfig(count=20, seed=4))
     params = sim.SimParams(controller=ControllerParams(mode="smooth"))

@@ -144,6 +144,7 @@ def _float64(tree):
 
 
 @pytest.mark.parametrize("risk", ["mean", "cvar"])
+@pytest.mark.slow
 def test_clipped_gradient_against_reverse_mode_and_a_numpy_twin(risk):
     """Unclipped (quantile 1), the forward-mode per-scenario gradient is the objective's
     reverse-mode gradient; clipped, it is the NumPy clip-and-average of per-scenario central
@@ -248,6 +249,7 @@ def _curves_without_timing(path):
 
 
 @pytest.mark.parametrize("method", ["adam", "cmaes"])
+@pytest.mark.slow
 def test_tune_runs_writes_outputs_and_resumes_bit_for_bit(tmp_path, monkeypatch, method):
     """A run of 3 steps equals one killed after its second checkpoint (step 2) and resumed
     to 3: the same gains and the same curves, number for number, for both optimisers (the
