@@ -58,6 +58,47 @@ f = Σ_p on_arc_p f_p taken with the smooth arc weight:
   tracking error over that phase [N]. Unlike ``force_error`` and ``std_force``, whose phase
   starts at a discrete settle event (so that they jump where a gain change moves that event,
   e.g. at F_n = band, where zero force enters the band), it is continuous in the gains.
+
+Smooth statistics, the smooth counterparts of the statistics of the settle window and the
+sliding phase (``smooth_<name>`` of ``<name>``, :data:`SMOOTH_COUNTERPARTS`). The exact ones
+start their phase at a discrete event (the first full ``hold`` window in band), so that
+their derivative holds the phase's start fixed while any finite change of a gain moves it.
+Here every event of the exact definition is replaced by a logistic weight of the quantity it
+thresholds, and the settle event by a smooth one built from them, so that the phase's start
+moves with the gains; every indicator is a product or running maximum of logistic weights.
+With σ the logistic function, w = ``smooth_force_width``, w_c = ``smooth_contact_width``,
+w_h = ``smooth_hold_width`` / dt [samples], H = hold / dt, A = transient_allowance / dt and f
+the arc force (below), at sample k:
+
+- onset o_k = max(o_{k-1}, σ((f - F_a) / w)) and samples since onset e_k = e_{k-1} + o_k;
+- in contact c_k = σ((f - contact_force) / w_c); in band
+  b_k = o_k σ((band - |f - F_n|) / w + log H) (|·| smoothed as √(x² + w²); the shift log H
+  puts the soft run's limit b / (1 - b) at H where f is held at the band's edge, so that the
+  soft settle happens where the exact one does, not w log H inside the band);
+- run r_k = b_k (r_{k-1} + 1), the soft count of consecutive in-band samples, with the run's
+  sums of u = (1, f, f², σ((f - 130 N) / w), max(f - 130 N, 0)) kept the same way;
+- settled s_k = max(s_{k-1}, σ((r_k - H + ½) / w_h)): how far the settle event has happened;
+- sliding phase Σ_k (s_k - s_{k-1}) · (the run's sums of u) + s_{k-1} c_k u_k (the window
+  joins the phase as it settles, as in the exact definition), and, for a run that does not
+  settle, Σ_k o_k c_k u_k (the contact samples after the onset) and, for the exceedance,
+  Σ_k σ((e_k - A - ½) / w_h) c_k u_k; the final s_T mixes them: stats = s_T phase +
+  (1 - s_T) fallback.
+
+From these, exactly as the exact statistics are made from their sums:
+``smooth_mean_force``, ``smooth_std_force``, ``smooth_force_error`` [N],
+``smooth_sliding_time`` [s], ``smooth_sliding_time_above_quasi_static`` [s],
+``smooth_sliding_impulse_above_quasi_static`` [N·s] and ``smooth_transient_time`` =
+dt (Σ_k o_k (1 - s_k) - (H - 1) s_T) [s] (from the onset to the start of the window).
+
+Their temperature τ is the common scale of these widths (:meth:`MetricConfig.at_temperature`;
+τ = 1 is MetricConfig's defaults). It is not the controller's temperature, which smooths the
+dynamics (smooth mode): τ smooths only the statistic of a given trajectory. As τ → 0 each
+weight tends to its exact indicator and each smooth statistic to its exact counterpart, on
+any trajectory on which no sample sits exactly on a threshold (tests/test_metrics.py). The
+force f of the smooth statistics is Σ_p a_p f_p with a_p a sharpened arc weight,
+σ((on_arc_p - ½) / ``smooth_arc_width``) rescaled to [0, 1], which tends to the exact
+statistics' on_arc_p > ½ (pedestrians slide off the sensed arc at ±π/2 during the slide, so
+the model's own smooth edge on_arc would not converge).
 """
 
 from __future__ import annotations
@@ -88,6 +129,24 @@ class MetricConfig:
     goal_radius: float = 0.15  # [m]
     force_width: float = 5.0  # [N] width of the smooth surrogates' force thresholds
     speed_width: float = 0.02  # [m/s] width of the smooth frozen-speed threshold
+    smooth_force_width: float = 1.0  # [N] the smooth statistics' onset, band and 130 N widths
+    smooth_contact_width: float = 0.25  # [N] their in-contact (contact_force) width
+    smooth_hold_width: float = 0.01  # [s] their width of the hold (and allowance) thresholds
+    smooth_arc_width: float = 0.03  # [-] their width of the on-arc threshold (on_arc > 0.5)
+
+    def at_temperature(self, temperature: float) -> "MetricConfig":
+        """This config with every smooth width (the soft surrogates' force_width and
+        speed_width, the smooth statistics' smooth_*_width) multiplied by ``temperature``
+        τ > 0: the temperature of the smooth metrics (τ → 0: the exact indicators)."""
+        if not temperature > 0.0:
+            raise ValueError(f"metric temperature = {temperature} must be above 0")
+        return dataclasses.replace(
+            self, force_width=self.force_width * temperature,
+            speed_width=self.speed_width * temperature,
+            smooth_force_width=self.smooth_force_width * temperature,
+            smooth_contact_width=self.smooth_contact_width * temperature,
+            smooth_hold_width=self.smooth_hold_width * temperature,
+            smooth_arc_width=self.smooth_arc_width * temperature)
 
 
 @pytree_dataclass
@@ -118,6 +177,14 @@ class MetricState:
     hull_time: jnp.ndarray
     hull_peak: jnp.ndarray
     soft: jnp.ndarray  # (len(SOFT_INTEGRALS),) the smooth surrogates' integrals, by name there
+    # The smooth statistics' accumulators (module doc), u = (1, f, f², above 130 N, excess):
+    smooth_onset: jnp.ndarray  # (3,) o_k, e_k [samples], soft transient [samples]
+    smooth_run: jnp.ndarray  # (6,) r_k, and Σ u over the soft run
+    smooth_settled: jnp.ndarray  # () s_k
+    smooth_phase: jnp.ndarray  # (5,) Σ u over the soft sliding phase
+    smooth_contact: jnp.ndarray  # (5,) Σ u over the fallback phase of a run that never
+    #   settles: (1, f, f²) of the contact samples after the onset, (above, excess) of those
+    #   transient_allowance after it
 
     def integral(self, name: str) -> jnp.ndarray:
         """The accumulated integral ``name`` of ISO_INTEGRALS or SOFT_INTEGRALS."""
@@ -145,15 +212,17 @@ RMS_FLOOR = 1e-3
 
 
 def metric_field(unit: str = "", *, piecewise_constant: bool = False,
-                 indicator: bool = False) -> Any:
+                 indicator: bool = False, smooth_of: str | None = None) -> Any:
     """A field of :class:`Metrics` with its metadata: the ``unit`` of the value ("-" for a
     count), ``indicator`` for a boolean (no unit and no derivative), ``piecewise_constant``
     for a metric that counts control periods or picks a sample time, so that its derivative
     with respect to the gains is zero almost everywhere (the sensitivity study shows a secant
-    for those)."""
+    for those), and ``smooth_of``: the exact metric that this smooth statistic converges to
+    as the temperature goes to 0."""
     return dataclasses.field(metadata={"unit": "" if indicator else unit,
                                        "indicator": indicator,
-                                       "piecewise_constant": piecewise_constant})
+                                       "piecewise_constant": piecewise_constant,
+                                       "smooth_of": smooth_of})
 
 
 @pytree_dataclass
@@ -196,6 +265,15 @@ class Metrics:
     bystander_impulse: jnp.ndarray = metric_field("N·s")
     soft_sliding_time: jnp.ndarray = metric_field("s")
     soft_force_rms: jnp.ndarray = metric_field("N")
+    smooth_transient_time: jnp.ndarray = metric_field("s", smooth_of="transient_time")
+    smooth_mean_force: jnp.ndarray = metric_field("N", smooth_of="mean_force")
+    smooth_std_force: jnp.ndarray = metric_field("N", smooth_of="std_force")
+    smooth_force_error: jnp.ndarray = metric_field("N", smooth_of="force_error")
+    smooth_sliding_time: jnp.ndarray = metric_field("s", smooth_of="sliding_time")
+    smooth_sliding_time_above_quasi_static: jnp.ndarray = metric_field(
+        "s", smooth_of="sliding_time_above_quasi_static")
+    smooth_sliding_impulse_above_quasi_static: jnp.ndarray = metric_field(
+        "N·s", smooth_of="sliding_impulse_above_quasi_static")
 
 
 METRIC_NAMES = tuple(f.name for f in dataclasses.fields(Metrics))
@@ -206,6 +284,9 @@ INDICATOR_METRICS = tuple(f.name for f in dataclasses.fields(Metrics) if f.metad
 #: Metrics that count samples or select a sample time: derivative 0 almost everywhere.
 PIECEWISE_CONSTANT_METRICS = tuple(f.name for f in dataclasses.fields(Metrics)
                                    if f.metadata["piecewise_constant"])
+#: Exact statistic → its smooth counterpart (the smooth statistics of the module doc).
+SMOOTH_COUNTERPARTS = {f.metadata["smooth_of"]: f.name for f in dataclasses.fields(Metrics)
+                       if f.metadata["smooth_of"]}
 
 
 def init_metric_state(point, attractor, n_pedestrians: int) -> MetricState:
@@ -219,7 +300,10 @@ def init_metric_state(point, attractor, n_pedestrians: int) -> MetricState:
         start=point, lateral=z, last_distance=jnp.linalg.norm(attractor - point),
         gap=jnp.full((n_pedestrians,), 1e3, point.dtype),
         episodes=jnp.zeros((n_pedestrians,), point.dtype), hull_time=z, hull_peak=z,
-        soft=jnp.zeros(len(SOFT_INTEGRALS), point.dtype))
+        soft=jnp.zeros(len(SOFT_INTEGRALS), point.dtype),
+        smooth_onset=jnp.zeros(3, point.dtype), smooth_run=jnp.zeros(6, point.dtype),
+        smooth_settled=z, smooth_phase=jnp.zeros(5, point.dtype),
+        smooth_contact=jnp.zeros(5, point.dtype))
 
 
 def update_metric_state(cfg: MetricConfig, m: MetricState, *, time, dt, force_limit,
@@ -297,6 +381,9 @@ def update_metric_state(cfg: MetricConfig, m: MetricState, *, time, dt, force_li
         "soft_sliding_time": sliding,
         "soft_squared_force_error": sliding * (f_arc - force_limit) ** 2,
     }
+    smooth = _update_smooth_statistics(
+        cfg, m, dt=dt, f=jnp.sum(_arc_weight(on_arc, cfg.smooth_arc_width) * ped_forces),
+        force_limit=force_limit, activation_force=activation_force)
     return MetricState(
         peak=jnp.maximum(m.peak, f), contacted=contacted, onset_time=onset_time, run=run,
         run_sum=run_sum, run_sumsq=run_sumsq, settled=settled, settle_time=settle_time,
@@ -309,7 +396,52 @@ def update_metric_state(cfg: MetricConfig, m: MetricState, *, time, dt, force_li
         episodes=m.episodes + new_episode.astype(f.dtype),
         hull_time=m.hull_time + dt * (hull_force > cfg.event_force).astype(f.dtype),
         hull_peak=jnp.maximum(m.hull_peak, hull_force),
-        soft=m.soft + dt * jnp.stack([soft_rates[name] for name in SOFT_INTEGRALS]))
+        soft=m.soft + dt * jnp.stack([soft_rates[name] for name in SOFT_INTEGRALS]),
+        **smooth)
+
+
+def _arc_weight(on_arc, width):
+    """The smooth statistics' weight of the sensed arc: σ((on_arc - ½) / width), rescaled to
+    be 0 at on_arc = 0 and 1 at on_arc = 1; the exact statistics' on_arc > 0.5 as width → 0.
+    Sharper than on_arc itself, whose edge (the model's ARC_EDGE_WIDTH) the exact statistics
+    cut at ½: contacts cross it as the pedestrian slides off the arc."""
+    lo = jax.nn.sigmoid(-0.5 / width)
+    return (jax.nn.sigmoid((on_arc - 0.5) / width) - lo) / (1.0 - 2.0 * lo)
+
+
+def _update_smooth_statistics(cfg: MetricConfig, m: MetricState, *, dt, f, force_limit,
+                              activation_force) -> dict:
+    """The smooth statistics' accumulators after one sample of the arc force f [N] (the
+    recursions of the module doc; field layout in :class:`MetricState`)."""
+    w, wc = cfg.smooth_force_width, cfg.smooth_contact_width
+    wh = cfg.smooth_hold_width / dt  # [samples]
+    hold_steps = jnp.round(cfg.hold / dt)
+    allowance_steps = jnp.round(cfg.transient_allowance / dt)
+    onset = jnp.maximum(m.smooth_onset[0], jax.nn.sigmoid((f - activation_force) / w))
+    since_onset = m.smooth_onset[1] + onset
+    in_contact = jax.nn.sigmoid((f - cfg.contact_force) / wc)
+    error = jnp.sqrt((f - force_limit) ** 2 + w * w)
+    # Shifted by log H: a force held at the band's edge has the run's limit b / (1 - b) = H,
+    # so that it just settles there, as in the exact definition (unshifted, the run of a
+    # force held d inside the edge tops out at e^(d / w) samples: a hold needs d > w log H).
+    in_band = onset * jax.nn.sigmoid((cfg.band - error) / w + jnp.log(hold_steps))
+    u = jnp.stack([jnp.ones_like(f), f, f * f,
+                   jax.nn.sigmoid((f - cfg.quasi_static_limit) / w),
+                   jnp.maximum(f - cfg.quasi_static_limit, 0.0)])
+    run = in_band * (m.smooth_run + jnp.concatenate([jnp.ones_like(f)[None], u]))
+    settled = jnp.maximum(m.smooth_settled,
+                          jax.nn.sigmoid((run[0] - hold_steps + 0.5) / wh))
+    phase = (m.smooth_phase + (settled - m.smooth_settled) * run[1:]
+             + m.smooth_settled * in_contact * u)
+    late = jax.nn.sigmoid((since_onset - allowance_steps - 0.5) / wh)
+    fallback = jnp.concatenate([onset * u[:3], late * u[3:]])
+    return dict(
+        # Σ o_k (1 - s_k) - (H - 1) s_k: the window's own H - 1 samples before the settle
+        # sample are taken off as it settles (the transient ends at the window's start).
+        smooth_onset=jnp.stack([onset, since_onset, m.smooth_onset[2] + onset * (1.0 - settled)
+                                - (hold_steps - 1.0) * (settled - m.smooth_settled)]),
+        smooth_run=run, smooth_settled=settled, smooth_phase=phase,
+        smooth_contact=m.smooth_contact + in_contact * fallback)
 
 
 def _moments(stats):
@@ -317,6 +449,25 @@ def _moments(stats):
     mean = stats[1] / count
     var = jnp.maximum(stats[2] / count - mean * mean, 0.0)
     return mean, jnp.sqrt(var + 1e-12) * (stats[0] > 1)
+
+
+def _smooth_metrics(m: MetricState, *, dt, force_limit) -> dict:
+    """The smooth statistics from their accumulators, made as the exact ones are from
+    theirs (the exact steps count > 0, count > 1 as clip(count, 0, 1), clip(count - 1, 0, 1):
+    equal at whole counts, continuous between)."""
+    s = m.smooth_settled
+    stats = s * m.smooth_phase + (1.0 - s) * m.smooth_contact
+    count = stats[0]
+    mean = stats[1] / jnp.maximum(count, 1.0)
+    var = jnp.maximum(stats[2] / jnp.maximum(count, 1.0) - mean * mean, 0.0)
+    return dict(
+        smooth_mean_force=mean,
+        smooth_std_force=jnp.sqrt(var + 1e-12) * jnp.clip(count - 1.0, 0.0, 1.0),
+        smooth_force_error=mean - force_limit * jnp.clip(count, 0.0, 1.0),
+        smooth_sliding_time=count * dt,
+        smooth_sliding_time_above_quasi_static=stats[3] * dt,
+        smooth_sliding_impulse_above_quasi_static=stats[4] * dt,
+        smooth_transient_time=m.smooth_onset[2] * dt)
 
 
 def finalize_metrics(m: MetricState, *, horizon, dt, force_limit, attractor) -> Metrics:
@@ -345,6 +496,7 @@ def finalize_metrics(m: MetricState, *, horizon, dt, force_limit, attractor) -> 
         peak_hull_force=m.hull_peak,
         sliding_time_above_quasi_static=sliding_above[0] * dt,
         sliding_impulse_above_quasi_static=sliding_above[1] * dt,
+        **_smooth_metrics(m, dt=dt, force_limit=force_limit),
         soft_force_rms=jnp.sqrt(jnp.maximum(
             m.integral("soft_squared_force_error")
             / (m.integral("soft_sliding_time") + SLIDING_TIME_FLOOR), RMS_FLOOR ** 2)),

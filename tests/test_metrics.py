@@ -3,10 +3,12 @@ recorded trajectory, with the definitions of jaxslide/metrics.py written out aga
 
 import numpy as np
 import jax
+import pytest
 import jax.numpy as jnp
 
 from jaxslide.metrics import (INDICATOR_METRICS, METRIC_NAMES, METRIC_UNITS,
                               PIECEWISE_CONSTANT_METRICS, RMS_FLOOR, SLIDING_TIME_FLOOR,
+                              SMOOTH_COUNTERPARTS,
                               MetricConfig, finalize_metrics, init_metric_state,
                               update_metric_state)
 from jaxslide.model.planar import ARC_EDGE_WIDTH, ARC_HALF_WIDTH
@@ -124,7 +126,46 @@ def reference_metrics(tr, i, attractor, cfg: MetricConfig, f_n=45.0, f_a=15.0, d
     out["soft_sliding_time"] = dt * sliding.sum()
     out["soft_force_rms"] = np.sqrt(max(dt * np.sum(sliding * (f_arc - f_n) ** 2)
                                     / (out["soft_sliding_time"] + SLIDING_TIME_FLOOR), RMS_FLOOR ** 2))
+    out.update(reference_smooth_statistics(force, on_arc, cfg, f_n, f_a, dt))
     return out
+
+
+def reference_smooth_statistics(force, on_arc, cfg: MetricConfig, f_n=45.0, f_a=15.0,
+                                dt=0.005) -> dict:
+    """The smooth statistics of jaxslide/metrics.py's module doc, from a (T, P) force record
+    [N] and its (T, P) arc weights, written out sample by sample in float64."""
+    sig = lambda x: 0.5 * (1.0 + np.tanh(0.5 * x))  # the logistic function, without overflow
+    w, wc, wh = cfg.smooth_force_width, cfg.smooth_contact_width, cfg.smooth_hold_width / dt
+    hold, allowance = round(cfg.hold / dt), round(cfg.transient_allowance / dt)
+    lo = sig(-0.5 / cfg.smooth_arc_width)
+    arc = (sig((on_arc - 0.5) / cfg.smooth_arc_width) - lo) / (1.0 - 2.0 * lo)
+    onset = since = transient = settled = 0.0
+    run, run_sums = 0.0, np.zeros(5)
+    phase, fallback = np.zeros(5), np.zeros(5)
+    for f in (arc * force).sum(-1):
+        onset = max(onset, sig((f - f_a) / w))
+        since += onset
+        touching = sig((f - cfg.contact_force) / wc)
+        band = onset * sig((cfg.band - np.hypot(f - f_n, w)) / w + np.log(hold))
+        u = np.array([1.0, f, f * f, sig((f - cfg.quasi_static_limit) / w),
+                      max(f - cfg.quasi_static_limit, 0.0)])
+        run, run_sums = band * (run + 1.0), band * (run_sums + u)
+        new = max(settled, sig((run - hold + 0.5) / wh))
+        phase += (new - settled) * run_sums + settled * touching * u
+        late = sig((since - allowance - 0.5) / wh)
+        fallback += touching * np.concatenate([onset * u[:3], late * u[3:]])
+        transient += onset * (1.0 - new) - (hold - 1.0) * (new - settled)
+        settled = new
+    stats = settled * phase + (1.0 - settled) * fallback
+    count = max(stats[0], 1.0)
+    mean = stats[1] / count
+    std = np.sqrt(max(stats[2] / count - mean * mean, 0.0) + 1e-12) * np.clip(stats[0] - 1, 0, 1)
+    return {"smooth_mean_force": mean, "smooth_std_force": std,
+            "smooth_force_error": mean - f_n * np.clip(stats[0], 0.0, 1.0),
+            "smooth_sliding_time": dt * stats[0],
+            "smooth_sliding_time_above_quasi_static": dt * stats[3],
+            "smooth_sliding_impulse_above_quasi_static": dt * stats[4],
+            "smooth_transient_time": dt * transient}
 
 
 #: Simulated time of the reference runs [s].
@@ -152,6 +193,11 @@ COVERAGE = {
     "reached the goal": lambda r: r["reached_goal"],
     "did not reach the goal": lambda r: not r["reached_goal"],
     "frozen": lambda r: r["frozen_time"] > 0,
+    "smooth statistics settled": lambda r: r["smooth_sliding_time"] > 0.5 and r["settled"],
+    "smooth statistics never settled": lambda r: (r["contacted"] and not r["settled"]
+                                                   and r["smooth_transient_time"] > 0.5),
+    "smooth exceedance while sliding": (
+        lambda r: r["smooth_sliding_impulse_above_quasi_static"] > 0.1),
 }
 
 
@@ -174,10 +220,10 @@ def test_online_metrics_match_the_offline_reference():
             ref = reference_metrics(res.trajectory, i, np.asarray(sc.attractor[i]), cfg.metrics)
             for key, value in ref.items():
                 got = float(np.asarray(getattr(res.metrics, key))[i])
-                if key == "std_force":
+                if key in ("std_force", "smooth_std_force"):
                     np.testing.assert_allclose(got**2, value**2, rtol=2 * METRIC_RTOL,
                                                atol=STD_VARIANCE_ATOL,
-                                               err_msg=f"scenario {i}: std_force²")
+                                               err_msg=f"scenario {i}: {key}²")
                     continue
                 np.testing.assert_allclose(got, value, rtol=METRIC_RTOL, atol=METRIC_ATOL,
                                            err_msg=f"scenario {i}: {key}")
@@ -295,3 +341,84 @@ def test_bystander_collisions_through_simulate_with_a_bystander_in_the_path():
     np.testing.assert_array_equal(got, ref)
     assert got[0] >= 1 and np.asarray(res.metrics.bystander_impulse)[0] > 0
     assert got[1] == 0 and np.asarray(res.metrics.bystander_impulse)[1] == 0
+
+
+#: The smooth statistics at temperature CONVERGED_TEMPERATURE against their exact
+#: counterparts: absolute [N, s, N·s] (a time decided one sample differently, 5 ms, fails).
+#: At τ the band's edge is smooth over a few τ N (and shifted out by τ log H N): at τ = 1e-3
+#: one sample of the simulated batch, 1.3 mN out of band, still counted as in band.
+CONVERGED_TEMPERATURE = 1e-4
+CONVERGED_ATOL = 2e-3
+CONVERGED_RTOL = 1e-4
+
+
+def _smooth_vs_exact(m) -> dict:
+    """max |smooth_<name> - <name>| over the batch, per exact name."""
+    return {exact: float(np.max(np.abs(np.asarray(getattr(m, smooth), float)
+                                       - np.asarray(getattr(m, exact), float))))
+            for exact, smooth in SMOOTH_COUNTERPARTS.items()}
+
+
+def ramped_force_records():
+    """(3, 600, 1) force records [N] whose crossings of every threshold are ramps (none sits
+    on a threshold): a 300 N impact decaying into F_n ± 20 N and settling, then a ramp to
+    150 N and back (sliding exceedance), then a slow decay out of contact; a force hovering
+    at the band's upper edge, 63-67 N, that settles late; and a force held at 150 N that
+    never settles."""
+    t = np.arange(600) * HAND_DT
+    settled = np.where(t < 0.05, 0.0, 45.0 + 255.0 * np.exp(-(t - 0.05) / 0.04))
+    settled += np.where((t > 1.5) & (t < 1.8), 105.0 * np.sin(np.pi * (t - 1.5) / 0.3), 0.0)
+    settled = np.where(t > 2.5, 45.0 * np.exp(-(t - 2.5) / 0.05), settled)
+    hovering = np.where(t < 0.05, 0.0, 65.0 + 2.0 * np.sin(2 * np.pi * t / 0.37) - 0.4 * t)
+    unsettled = np.where(t < 0.05, 0.0, np.minimum(3000.0 * (t - 0.05), 150.0) + 0.3)
+    return np.stack([settled, hovering, unsettled])[..., None]
+
+
+def test_smooth_statistics_converge_to_the_exact_ones_on_hand_built_records():
+    """As the temperature goes to 0 every smooth statistic tends to its exact counterpart on
+    each record, and at temperature 1 they differ (the comparison is not trivial)."""
+    cfg = MetricConfig()
+    errors = {tau: [_smooth_vs_exact(online_metrics_of(f, cfg.at_temperature(tau)))
+                    for f in ramped_force_records()]
+              for tau in (1.0, 0.1, CONVERGED_TEMPERATURE)}
+    for r, record in enumerate(ramped_force_records()):
+        exact = online_metrics_of(record, cfg)
+        for name in SMOOTH_COUNTERPARTS:
+            value = abs(float(getattr(exact, name)))
+            assert errors[CONVERGED_TEMPERATURE][r][name] <= (
+                CONVERGED_ATOL + CONVERGED_RTOL * value), (r, name, errors)
+    # Each record exercises its case, and temperature 1 is visibly away from the limit.
+    exact = [online_metrics_of(f, cfg) for f in ramped_force_records()]
+    assert bool(exact[0].settled) and bool(exact[1].settled) and not bool(exact[2].settled)
+    assert float(exact[0].sliding_impulse_above_quasi_static) > 0.5
+    assert float(exact[1].transient_time) > 0.3
+    assert max(e["mean_force"] for e in errors[1.0]) > 10 * CONVERGED_ATOL
+    assert max(e["transient_time"] for e in errors[1.0]) > 10 * CONVERGED_ATOL
+
+
+def test_smooth_statistics_converge_on_a_simulated_batch_in_exact_mode():
+    """Exact controller mode (the metric temperature does not change the trajectory): at
+    temperature CONVERGED_TEMPERATURE each smooth statistic equals its exact counterpart over
+    a batch that settles, does not settle and slides off the sensed arc."""
+    sc = generate_scenarios(ScenarioConfig(count=12, seed=11))
+    runs = {tau: jax.device_get(simulate(SimParams(), sc, SimConfig(
+        horizon=3.0, metrics=MetricConfig().at_temperature(tau))).metrics)
+        for tau in (1.0, CONVERGED_TEMPERATURE)}
+    m = runs[CONVERGED_TEMPERATURE]
+    for exact, smooth in SMOOTH_COUNTERPARTS.items():
+        np.testing.assert_allclose(np.asarray(getattr(m, smooth)), np.asarray(getattr(m, exact)),
+                                   rtol=CONVERGED_RTOL, atol=CONVERGED_ATOL, err_msg=smooth)
+    settled = np.asarray(m.settled)
+    assert settled.any() and (np.asarray(m.contacted) & ~settled).any()
+    assert _smooth_vs_exact(runs[1.0])["mean_force"] > 10 * CONVERGED_ATOL
+
+
+def test_metric_temperature_scales_every_width_and_rejects_zero():
+    cfg = MetricConfig().at_temperature(0.5)
+    for name in ("force_width", "speed_width", "smooth_force_width", "smooth_contact_width",
+                 "smooth_hold_width", "smooth_arc_width"):
+        assert getattr(cfg, name) == 0.5 * getattr(MetricConfig(), name), name
+    assert cfg.band == MetricConfig().band
+    for bad in (0.0, -1.0):
+        with pytest.raises(ValueError, match="temperature"):
+            MetricConfig().at_temperature(bad)
