@@ -414,6 +414,18 @@ def _sensitivity(args) -> int:
     if piecewise:
         print(f"{', '.join(piecewise)}: piecewise constant in the gains (derivative 0); "
               "plots show the secant")
+    if report.get("secant_check"):
+        print(f"dM/dg: derivative of the metric as computed (smooth_*: the smooth statistic, "
+              f"whose phase moves with the gains); secant: ±{args.secant_fraction:g} of each "
+              f"gain's range, of the same metric; exact sec.: of the smooth statistic's exact "
+              f"counterpart; holds to: the largest step (of {sens.LADDER_STEPS}, FD scale to "
+              f"the secant's) at which the batch-mean derivative and secant agree within "
+              f"{sens.SECANT_TOLERANCE:g}; * rough: read the secant for a change of that size")
+        rough = sens.rough_pairs(report)
+        key = {m: g for m, g in rough.items() if m in sens.KEY_METRICS}
+        print(f"rough pairs: {sum(len(g) for g in rough.values())} of "
+              f"{len(report['metrics']) * len(gains)}; of the key metrics: "
+              + ("; ".join(f"{m} vs {', '.join(g)}" for m, g in key.items()) or "none"))
     for path in sens.write_study(report, args.out, plots=not args.no_plots):
         print(f"wrote {path}")
     return 0
@@ -425,7 +437,9 @@ def _add_sensitivity_parser(sub):
         description="Forward-mode derivatives (and elasticities) of each SPEC §7 metric with "
                     "respect to the sliding-DS gains, per scenario, aggregated by speed, "
                     "impact angle, pedestrian type and behaviour, checked against central "
-                    "finite differences (float64, smooth and exact modes) on a sample. "
+                    "finite differences (float64, smooth and exact modes) on a sample, and "
+                    "against secants from the FD step up to --secant-fraction of each "
+                    "gain's range (the pairs that disagree are flagged rough). "
                     "Writes DIR/sensitivity.json, DIR/heatmap_<metric>.png and DIR/bars.png.")
     p.add_argument("--config", default="configs/default.toml",
                    help="run config (default configs/default.toml)")

@@ -21,7 +21,16 @@ term                            per scenario                                    
 ``frozen_time``                 soft time slower than 0.05 m/s before arrival    0.5
                                 [s] / 1 s
 ``hull_and_bystander_impulse``  (hull impulse + bystander impulse) / 10 N·s      1.0
+``sliding_force_rms``           RMS of f - F_n over the smooth sliding phase     0.0
+                                (√(smooth_force_error² + smooth_std_force²),
+                                after the smooth settle event) / 20 N
 ==============================  ===============================================  ======
+
+``sliding_force_rms`` is off by default (weight 0: the objective is what it was): it is the
+smooth counterpart of the exact statistics' tracking error (bias² + std² of the force over
+the phase after the settle event, :mod:`jaxslide.metrics`' smooth statistics), where
+``force_tracking`` weights every in-band sample, before settling too; switch it on in
+``[objective.weights]``.
 
 The weights bring every weighted term to order one at the paper's gains on the held-out set
 of ``configs/tune.toml`` (each term's value there is in the README's tuning section), with
@@ -68,7 +77,8 @@ if TYPE_CHECKING:
     from jaxslide.config import TuneConfig
 
 TERMS = ("time_above_limit", "impulse_above_limit", "peak_force", "force_tracking",
-         "out_of_band_time", "progress", "frozen_time", "hull_and_bystander_impulse")
+         "out_of_band_time", "progress", "frozen_time", "hull_and_bystander_impulse",
+         "sliding_force_rms")
 #: Terms renamed: the old name (in older configs' ``[objective.weights]``) → the new one.
 #: ``transient_time`` was the soft time out of the F_n band, transient and later excursions
 #: alike (not the transient time metric); ``secondary_collisions`` was the impulse on the
@@ -95,6 +105,7 @@ class ObjectiveWeights:
     progress: float = 5.0
     frozen_time: float = 0.5
     hull_and_bystander_impulse: float = 1.0
+    sliding_force_rms: float = 0.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -138,6 +149,9 @@ def objective_terms(metrics: Metrics, start_distance) -> dict[str, jnp.ndarray]:
         "frozen_time": metrics.soft_frozen_time / TIME_SCALE,
         "hull_and_bystander_impulse": (metrics.hull_impulse + metrics.bystander_impulse)
                                       / IMPULSE_SCALE,
+        "sliding_force_rms": jnp.sqrt(metrics.smooth_force_error ** 2
+                                      + metrics.smooth_std_force ** 2 + TRACKING_EPS ** 2)
+                             / TRACKING_BAND,
     }
 
 

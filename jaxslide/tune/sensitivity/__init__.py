@@ -25,6 +25,17 @@ mode smooths the controller's switches, not these metric definitions; the soft_*
 Metrics, where present, are smooth). For those,
 :func:`secant_sensitivities` gives a central difference over a finite step
 (:data:`SECANT_FRACTION` of each gain's range) on the whole batch, and the plots use it.
+The statistics of the sliding phase and of the transient (mean, std and error of the force,
+sliding time, transient time) have a derivative, but one that holds the phase's start (a
+discrete settle event) fixed, while a finite change of a gain moves it: their smooth
+counterparts (``smooth_*``, :data:`jaxslide.metrics.SMOOTH_COUNTERPARTS`) move it smoothly,
+and the key metrics of the table and the plots are those.
+
+Whether a derivative predicts the change that a gain change makes is checked for every metric
+and gain: secants at :data:`LADDER_STEPS` steps from the finite-difference scale up to the
+study's secant (:func:`secant_ladder`), against the derivative
+(:mod:`~jaxslide.tune.sensitivity.secant_check`): the largest step at which they agree, and
+the pairs that are *rough* at the scale of a gain change (flagged in the table and the plots).
 
 The check: central finite differences ``(m(g + h) - m(g - h)) / 2h`` with a relative step
 :data:`FD_RELATIVE_STEP` on a sample of scenarios, in float64, for every gain and metric, in
@@ -34,7 +45,8 @@ forward-mode Jacobian of the same sample, mode and precision.
 
 The package, one job per module: :mod:`~jaxslide.tune.sensitivity.jacobian` (the forward-mode
 Jacobian, elasticities, finite differences, secants), :mod:`~jaxslide.tune.sensitivity.fd_check`
-(the check against finite differences), :mod:`~jaxslide.tune.sensitivity.study` (the study of
+(the check against finite differences), :mod:`~jaxslide.tune.sensitivity.secant_check` (the
+derivative against the secant ladder), :mod:`~jaxslide.tune.sensitivity.study` (the study of
 a batch as a JSON-ready dict) and :mod:`~jaxslide.tune.sensitivity.report` (table, JSON,
 plots). ``jaxslide sensitivity`` (:mod:`jaxslide.cli`) runs the study. The public names are
 re-exported here.
@@ -46,15 +58,20 @@ from jaxslide.tune.sensitivity.fd_check import (DEFAULT_FD_SAMPLES, FD_SCALE_FLO
                                                 correlation, relative_differences,
                                                 sample_indices)
 from jaxslide.tune.sensitivity.jacobian import (DEFAULT_GAINS, ELASTICITY_FLOOR,
-                                                FD_RELATIVE_STEP, SECANT_FRACTION,
-                                                SENSITIVITY_METRICS, ZERO_DERIVATIVE,
-                                                Sensitivity, as_float64, check_gains,
-                                                elasticities, finite_differences,
-                                                forward_jacobian, gain_vector, metric_matrix,
-                                                metric_values, secant_sensitivities,
+                                                FD_RELATIVE_STEP, LADDER_STEPS,
+                                                SECANT_FRACTION, SENSITIVITY_METRICS,
+                                                ZERO_DERIVATIVE, Sensitivity, as_float64,
+                                                check_gains, elasticities, finite_differences,
+                                                forward_jacobian, gain_vector, ladder_steps,
+                                                metric_matrix, metric_values, range_widths,
+                                                secant_ladder, secant_sensitivities,
                                                 sensitivities, with_gains)
-from jaxslide.tune.sensitivity.report import (display_kind, format_table, plot_bars,
+from jaxslide.tune.sensitivity.secant_check import (SECANT_SCALE_FLOOR, SECANT_TOLERANCE,
+                                                    rough_pairs, step_agreement)
+from jaxslide.tune.sensitivity.report import (agrees_up_to, check_entry, display_kind,
+                                              format_table, is_rough, plot_bars,
                                               plot_heatmaps, write_study)
-from jaxslide.tune.sensitivity.study import (DEFAULT_HORIZON, KEY_METRICS, PRECISIONS,
+from jaxslide.tune.sensitivity.study import (DEFAULT_HORIZON, KEY_METRICS, LADDER_SMALLEST,
+                                             PRECISIONS,
                                              aggregate_by_condition, jsonable, run_study,
                                              speed_angle_grid, summary, versions)

@@ -38,6 +38,9 @@ ZERO_DERIVATIVE = 1e-9
 #: Secant step of :func:`secant_sensitivities`: this fraction of each gain's SPEC §4 range.
 SECANT_FRACTION = 0.05
 
+#: Rungs of the secant ladder (:func:`secant_ladder`), FD scale to SECANT_FRACTION.
+LADDER_STEPS = 5
+
 #: Elasticities only where |metric| exceeds this fraction of the batch's largest |metric|
 #: (a metric of 0, e.g. the mean force of a run without contact, has no log).
 ELASTICITY_FLOOR = 1e-3
@@ -176,6 +179,27 @@ def finite_differences(params: SimParams, scenarios: Scenarios, config: SimConfi
     return np.stack(columns, -1)
 
 
+def _secants(params, scenarios, config, gain_names, half_steps) -> np.ndarray:
+    """(N, K, G) (m(g + h_j e_j) - m(g - h_j e_j)) / 2 h_j for the (G,) ``half_steps`` h,
+    one-sided where a step would leave the gain's range."""
+    values = gain_vector(params, gain_names)
+    columns = []
+    for j, name in enumerate(gain_names):
+        lo, hi = gain_map.param_range(name, config.planner)
+        g, h = float(values[j]), float(half_steps[j])
+        up, down = min(g + h, hi), max(g - h, lo)
+        plus = metric_values(params, scenarios, values.at[j].set(up), config, gain_names)
+        minus = metric_values(params, scenarios, values.at[j].set(down), config, gain_names)
+        columns.append((np.asarray(plus, float) - np.asarray(minus, float)) / (up - down))
+    return np.stack(columns, -1)
+
+
+def range_widths(gain_names, planner) -> np.ndarray:
+    """(G,) hi - lo of each gain's range (SPEC §4, or the planner parameter's)."""
+    return np.array([np.subtract(*gain_map.param_range(n, planner)[::-1]) for n in gain_names],
+                    float)
+
+
 def secant_sensitivities(params: SimParams, scenarios: Scenarios,
                          config: SimConfig = SimConfig(), gains=DEFAULT_GAINS,
                          fraction: float = SECANT_FRACTION) -> np.ndarray:
@@ -186,16 +210,38 @@ def secant_sensitivities(params: SimParams, scenarios: Scenarios,
     if not 0.0 < fraction <= 0.5:
         raise ValueError(f"secant fraction = {fraction} is outside (0, 0.5]")
     gain_names = check_gains(gains, config.planner)
-    values = gain_vector(params, gain_names)
-    columns = []
-    for j, name in enumerate(gain_names):
-        lo, hi = gain_map.param_range(name, config.planner)
-        g = float(values[j])
-        up, down = min(g + fraction * (hi - lo), hi), max(g - fraction * (hi - lo), lo)
-        plus = metric_values(params, scenarios, values.at[j].set(up), config, gain_names)
-        minus = metric_values(params, scenarios, values.at[j].set(down), config, gain_names)
-        columns.append((np.asarray(plus, float) - np.asarray(minus, float)) / (up - down))
-    return np.stack(columns, -1)
+    return _secants(params, scenarios, config, gain_names,
+                    fraction * range_widths(gain_names, config.planner))
+
+
+def ladder_steps(values, gain_names, planner: str = "linear_ds",
+                 fraction: float = SECANT_FRACTION, count: int = LADDER_STEPS,
+                 smallest: float = FD_RELATIVE_STEP) -> np.ndarray:
+    """(count, G) half-steps h of :func:`secant_ladder`, geometric from the finite-difference
+    scale, ``smallest`` · max(|g|, 1) (FD_RELATIVE_STEP: where central differences converge
+    to the derivative), up to the study's secant, ``fraction`` of each gain's range."""
+    if count < 2:
+        raise ValueError(f"ladder steps = {count} must be at least 2 (FD scale and secant)")
+    top = fraction * range_widths(gain_names, planner)
+    bottom = np.minimum(smallest * np.maximum(np.abs(np.asarray(values, float)), 1.0), top)
+    return np.exp(np.linspace(np.log(bottom), np.log(top), count))
+
+
+def secant_ladder(params: SimParams, scenarios: Scenarios, config: SimConfig = SimConfig(),
+                  gains=DEFAULT_GAINS, fraction: float = SECANT_FRACTION,
+                  count: int = LADDER_STEPS, smallest: float = FD_RELATIVE_STEP):
+    """Secants at the half-steps of :func:`ladder_steps`: returns ((count, G) half-steps in
+    gain units, (count, N, K, G) secants). Its last rung is :func:`secant_sensitivities` at
+    ``fraction``, its first a central difference at the finite-difference step (run it in
+    float64, as :func:`finite_differences`)."""
+    if not 0.0 < fraction <= 0.5:
+        raise ValueError(f"secant fraction = {fraction} is outside (0, 0.5]")
+    gain_names = check_gains(gains, config.planner)
+    steps = ladder_steps(gain_vector(params, gain_names), gain_names, config.planner,
+                         fraction, count, smallest)
+    # The last rung exactly as secant_sensitivities computes it (the same float products).
+    steps[-1] = fraction * range_widths(gain_names, config.planner)
+    return steps, np.stack([_secants(params, scenarios, config, gain_names, h) for h in steps])
 
 
 def as_float64(tree):

@@ -22,9 +22,33 @@ def display_kind(report: dict, metric: str, elasticity: bool = False) -> str:
     return "secant" if secant else "derivative"
 
 
+def check_entry(report: dict, metric: str, gain: str) -> dict | None:
+    """The secant check of (metric, gain) (:mod:`~jaxslide.tune.sensitivity.secant_check`),
+    None where the study computed no secants."""
+    return (report.get("secant_check") or {}).get(metric, {}).get(gain)
+
+
+def is_rough(report: dict, metric: str, gain: str) -> bool:
+    """Whether the study flagged (metric, gain): derivative and secants disagree at some step
+    up to the study's secant."""
+    entry = check_entry(report, metric, gain)
+    return bool(entry and entry["rough"])
+
+
+def agrees_up_to(report: dict, metric: str, gain: str) -> str:
+    """The largest step at which derivative and secants agree, as text: a percentage of the
+    gain's range, "-" without secants, "none" where they differ at the FD scale already."""
+    entry = check_entry(report, metric, gain)
+    if entry is None:
+        return "-"
+    return "none" if entry["agrees_up_to"] is None else f"{100 * entry['agrees_up_to']:.2g}%"
+
+
 def plot_heatmaps(report: dict, out_dir: Path, metrics=KEY_METRICS) -> list[Path]:
     """``heatmap_<metric>.png``: mean ∂ metric / ∂ gain per speed × impact-angle cell, one
-    panel per gain (diverging colours centred on 0; cells annotated; empty cells grey)."""
+    panel per gain (diverging colours centred on 0; cells annotated; empty cells grey). A
+    panel of a rough pair (:func:`is_rough`) is titled ROUGH with the step up to which its
+    derivative holds, and framed in red."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -57,7 +81,13 @@ def plot_heatmaps(report: dict, out_dir: Path, metrics=KEY_METRICS) -> list[Path
             ax.set_yticklabels(grid["speed_labels"], fontsize=7)
             ax.set_xlabel("impact angle γ₀ [rad]", fontsize=8)
             unit = f"{METRIC_UNITS.get(metric, '')}/{report['units']['gains'].get(gain, '')}"
-            ax.set_title(f"∂/∂ {gain} [{unit}]", fontsize=8)
+            title = f"∂/∂ {gain} [{unit}]"
+            if kind == "derivative" and is_rough(report, metric, gain):
+                title += f"\nROUGH: holds to {agrees_up_to(report, metric, gain)} of range"
+                for spine in ax.spines.values():
+                    spine.set_edgecolor("red")
+                    spine.set_linewidth(2.0)
+            ax.set_title(title, fontsize=8, color="red" if "ROUGH" in title else "black")
             fig.colorbar(im, ax=ax, fraction=0.046, pad=0.04).ax.tick_params(labelsize=6)
         axes[0][0].set_ylabel("nominal speed")
         how = ("secant ±{:.0%} of range".format(report["config"]["secant_fraction"])
@@ -73,7 +103,8 @@ def plot_heatmaps(report: dict, out_dir: Path, metrics=KEY_METRICS) -> list[Path
 
 def plot_bars(report: dict, out_dir: Path, metrics=KEY_METRICS) -> Path:
     """``bars.png``: mean elasticity ∂ log metric / ∂ log gain per gain, one panel per key
-    metric, with standard-error bars."""
+    metric, with standard-error bars; secants hatched //, rough pairs (:func:`is_rough`)
+    cross-hatched with a red edge."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -88,14 +119,23 @@ def plot_bars(report: dict, out_dir: Path, metrics=KEY_METRICS) -> Path:
         mean = np.array([stats[g]["mean"] for g in gains], float)
         err = np.array([stats[g]["std"] / math.sqrt(max(stats[g]["count"], 1)) for g in gains],
                        float)
-        ax.bar(range(len(gains)), np.nan_to_num(mean), yerr=np.nan_to_num(err),
-               color=[f"C{i}" for i in range(len(gains))], capsize=3,
-               hatch="//" if kind.startswith("secant") else None)
+        bars = ax.bar(range(len(gains)), np.nan_to_num(mean), yerr=np.nan_to_num(err),
+                      color=[f"C{i}" for i in range(len(gains))], capsize=3,
+                      hatch="//" if kind.startswith("secant") else None)
+        if not kind.startswith("secant"):
+            for bar, gain in zip(bars, gains):
+                if is_rough(report, metric, gain):
+                    bar.set_hatch("xx")
+                    bar.set_edgecolor("red")
         ax.axhline(0.0, color="k", lw=0.6)
         ax.set_xticks(range(len(gains)))
         ax.set_xticklabels(gains, rotation=30, ha="right", fontsize=7)
         ax.set_title(metric + (" (secant)" if kind.startswith("secant") else ""), fontsize=9)
     axes[0][0].set_ylabel("mean elasticity ∂ log m / ∂ log g")
+    if report.get("secant_check"):
+        fig.text(0.01, 0.01, "xx, red edge: rough (derivative and secant disagree below "
+                 f"±{report['config']['secant_fraction']:.0%} of the range)", fontsize=7,
+                 color="red")
     fig.tight_layout()
     path = out_dir / "bars.png"
     fig.savefig(path, dpi=110)
@@ -105,23 +145,33 @@ def plot_bars(report: dict, out_dir: Path, metrics=KEY_METRICS) -> Path:
 
 def format_table(report: dict, metrics=KEY_METRICS) -> str:
     """Key metrics × gains: mean forward-mode derivative, mean elasticity, mean secant
-    derivative, and the finite-difference agreement per mode (fraction of the sample within
-    tolerance, median relative error)."""
+    derivative (±secant_fraction of the range) of the same metric, and for a smooth statistic
+    the mean secant of its exact counterpart; the largest step (percentage of the gain's
+    range) at which derivative and secants agree, ``*`` for a rough pair; and the
+    finite-difference agreement per mode (fraction of the sample within tolerance, median
+    relative error)."""
     fd = report.get("finite_differences", {}).get("modes", {})
     modes = list(fd)
     metrics = [m for m in metrics if m in report["metrics"]]
+    exact_of = {c: m for m, c in report.get("smooth_counterparts", {}).items()}
     wm = max([len("metric")] + [len(m) for m in metrics]) + 2
     wg = max([len("gain")] + [len(g) for g in report["gains"]]) + 2
     head = (f"{'metric':<{wm}}{'gain':<{wg}}{'dM/dg':>11}{'elasticity':>11}{'secant':>11}"
+            f"{'exact sec.':>11}{'holds to':>10}"
             + "".join(f"{'FD ' + m + ' ok / med':>22}" for m in modes))
     lines = [head, "-" * len(head)]
+    has_secant = "secant" in report["summary"]
     for metric in metrics:
         for gain in report["gains"]:
             d = report["summary"]["derivative"][metric][gain]["mean"]
             e = report["summary"]["elasticity"][metric][gain]["mean"]
-            s = (report["summary"]["secant"][metric][gain]["mean"]
-                 if "secant" in report["summary"] else float("nan"))
-            row = f"{metric:<{wm}}{gain:<{wg}}{d:>11.3g}{e:>11.3g}{s:>11.3g}"
+            s = report["summary"]["secant"][metric][gain]["mean"] if has_secant else float("nan")
+            exact = exact_of.get(metric)
+            x = (report["summary"]["secant"][exact][gain]["mean"]
+                 if has_secant and exact in report["summary"]["secant"] else float("nan"))
+            flag = "*" if is_rough(report, metric, gain) else " "
+            row = (f"{metric:<{wm}}{gain:<{wg}}{d:>11.3g}{e:>11.3g}{s:>11.3g}{x:>11.3g}"
+                   f"{agrees_up_to(report, metric, gain):>9}{flag}")
             for m in modes:
                 a = fd[m]["agreement"][metric][gain]
                 cell = ("zero" if a["zero"] else

@@ -16,22 +16,31 @@ import numpy as np
 
 from jaxslide import grouping
 from jaxslide.control.sliding_ds import SlidingDSGains
-from jaxslide.metrics import METRIC_NAMES, METRIC_UNITS, PIECEWISE_CONSTANT_METRICS
+from jaxslide.metrics import (METRIC_NAMES, METRIC_UNITS, PIECEWISE_CONSTANT_METRICS,
+                              SMOOTH_COUNTERPARTS)
 from jaxslide.model.scenarios import BEHAVIOURS, PEDESTRIAN_TYPES, Scenarios
 from jaxslide.simulate import SimConfig, SimParams
 from jaxslide.tune.gains import unit_of
 from jaxslide.tune.sensitivity.fd_check import (DEFAULT_FD_SAMPLES, FD_TOLERANCE, agreement,
                                                 check_against_finite_differences)
 from jaxslide.tune.sensitivity.jacobian import (DEFAULT_GAINS, ELASTICITY_FLOOR,
-                                                FD_RELATIVE_STEP, SECANT_FRACTION,
-                                                as_float64, check_gains, elasticities,
-                                                gain_vector, metric_values,
-                                                secant_sensitivities, sensitivities)
+                                                FD_RELATIVE_STEP, LADDER_STEPS,
+                                                SECANT_FRACTION, range_widths, as_float64,
+                                                check_gains, elasticities, gain_vector,
+                                                metric_values, secant_ladder, sensitivities)
+from jaxslide.tune.sensitivity.secant_check import (SECANT_SCALE_FLOOR, SECANT_TOLERANCE,
+                                                    step_agreement)
 
-#: Metrics shown in the heat maps, the bar chart and the printed table; with the smooth
-#: out-of-band time (a differentiable stand-in for the transient time) where Metrics has it.
-KEY_METRICS = ("peak_force", "mean_force", "transient_time", "progress") + tuple(
-    n for n in ("soft_out_of_band_time",) if n in METRIC_NAMES)
+#: Metrics shown in the heat maps, the bar chart and the printed table: the smooth statistics
+#: of the sliding phase and of the transient (whose derivatives include the motion of the
+#: phase's start; the exact ones' derivative holds it fixed) and the soft out-of-band time.
+KEY_METRICS = ("peak_force", SMOOTH_COUNTERPARTS["mean_force"],
+               SMOOTH_COUNTERPARTS["transient_time"], "progress", "soft_out_of_band_time")
+
+#: Smallest rung of the secant ladder, relative to max(|gain|, 1), per precision: float64
+#: resolves the finite-difference step; in float32 a step of 1e-4 is below the metrics'
+#: rounding noise (see PRECISIONS), so the ladder starts at 1e-2.
+LADDER_SMALLEST = {"float64": FD_RELATIVE_STEP, "float32": 1e-2}
 
 #: Floating-point precision of a study. float64 is the default: the contact dynamics amplify
 #: rounding in the tangents, so float32 derivatives of contact runs are off by more than 1 %
@@ -161,13 +170,19 @@ def _study(params, scenarios, config, gain_names, *, fd_samples, secant_fraction
     names = sens.metric_names
     jac, ela = np.asarray(sens.jacobian, float), np.asarray(sens.elasticity, float)
     values = {"derivative": jac, "elasticity": ela}
+    secant_check = None
     if secant_fraction:
         t0 = time.perf_counter()
-        secant = secant_sensitivities(params, scenarios, config, gain_names, secant_fraction)
+        steps, ladder = secant_ladder(params, scenarios, config, gain_names, secant_fraction,
+                                      LADDER_STEPS,
+                                      LADDER_SMALLEST["float32" if reference else "float64"])
         timing["secant_s"] = time.perf_counter() - t0
+        secant = ladder[-1]
         values["secant"] = secant
         values["secant_elasticity"] = np.asarray(
             elasticities(sens.metrics, secant, sens.gain_values), float)
+        secant_check = step_agreement(jac, ladder, steps, sens.metrics, names, gain_names,
+                                      range_widths(gain_names, config.planner))
     bins = grouping.condition_groupings(scenarios, angle_range)
     counts, _ = speed_angle_grid(jac, bins)
     grid = {"speed_labels": list(bins["speed"].labels),
@@ -189,6 +204,8 @@ def _study(params, scenarios, config, gain_names, *, fd_samples, secant_fraction
                                  for f in dataclasses.fields(SlidingDSGains)},
                    "fd_samples": fd_samples, "fd_step": FD_RELATIVE_STEP,
                    "fd_tolerance": FD_TOLERANCE, "secant_fraction": secant_fraction,
+                   "ladder_steps": LADDER_STEPS, "secant_tolerance": SECANT_TOLERANCE,
+                   "secant_scale_floor": SECANT_SCALE_FLOOR,
                    "elasticity_floor": ELASTICITY_FLOOR},
         "versions": versions(),
         "method": "forward mode (jax.jvp vmapped over the gain basis); elasticity = "
@@ -197,12 +214,16 @@ def _study(params, scenarios, config, gain_names, *, fd_samples, secant_fraction
         "units": {"metrics": {m: METRIC_UNITS.get(m, "") for m in names},
                   "gains": {g: unit_of(g, config.planner) for g in gain_names}},
         "piecewise_constant_metrics": [m for m in names if m in PIECEWISE_CONSTANT_METRICS],
+        "smooth_counterparts": {m: c for m, c in SMOOTH_COUNTERPARTS.items() if m in names},
         "metric_mean": dict(zip(names, np.nanmean(np.asarray(sens.metrics, float), 0).tolist())),
         "summary": {kind: summary(v, names, gain_names) for kind, v in values.items()},
         # Where the local derivative predicts the finite-step change (correlation over the
         # batch); a low one means jumps or strong curvature within the secant step.
         "secant_vs_derivative": (agreement(jac, values["secant"], names, gain_names)
                                  if "secant" in values else None),
+        # The batch-mean derivative against secants from the FD scale to the study's step:
+        # the largest step at which they agree, and the pairs rough at a gain change's scale.
+        "secant_check": secant_check,
         "aggregates": {kind: aggregate_by_condition(v, bins, names, gain_names)
                        for kind, v in values.items()},
         "speed_angle": grid,
