@@ -60,6 +60,7 @@ def test_training_writes_its_outputs_and_learns(trained):
     assert std[("lstm", "M_z")] < 0.8 * std[("raw", "M_z")]
 
 
+@pytest.mark.slow
 def test_resume_continues_to_the_same_result(tmp_path, monkeypatch):
     config = _config(epochs=2, svr_samples=0)
     straight = tmp_path / "straight"

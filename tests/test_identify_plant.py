@@ -141,6 +141,7 @@ def test_exact_settle_transient_is_the_projects_metric(tiny):
                                    rtol=1e-4)
 
 
+@pytest.mark.slow
 def test_loss_is_zero_at_truth_and_fit_recovers_it(tiny):
     params, scenarios, problem, targets = tiny
     weight = jnp.asarray([1.0, 0.0])  # the settle definition the targets came from
@@ -215,6 +216,7 @@ def test_peak_summary_and_pedestrian_factors():
                  "servo": {"speed_bandwidth": 9.0}, "loop": {"latency_steps": 6}}
 
 
+@pytest.mark.slow
 def test_command_writes_its_files(tmp_path, capsys):
     from jaxslide.cli import main
 

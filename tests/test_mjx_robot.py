@@ -109,6 +109,7 @@ def test_a_rearranged_qolo_collides_like_the_generated_one(robot_file):
     np.testing.assert_allclose(own_f[-200:].mean(), qolo_f[-200:].mean(), atol=MEAN_FORCE_ATOL)
 
 
+@pytest.mark.slow
 def test_mujoco_c_steps_a_rearranged_robot_like_mjx(robot_file):
     robot = mjx_backend.read_robot(robot_file)
     dt, steps = 1.25e-3, 400  # contact at 0.3 s
@@ -209,6 +210,7 @@ def test_the_command_line_reports_a_broken_robot_before_simulating(tmp_path, cap
     assert not (out / "metrics.json").exists()
 
 
+@pytest.mark.slow
 def test_the_command_line_simulates_a_robot_file_and_records_it(robot_file, tmp_path, capsys):
     """``jaxslide simulate --mjcf FILE`` runs on the file, and the run folder's config.json names
     it (so that ``jaxslide render`` re-simulates the same robot)."""

@@ -104,6 +104,7 @@ def test_objective_gradient_through_planner_parameters_matches_central_differenc
             assert abs(fd - g[i]) <= FD_RTOL * max(abs(fd), abs(g[i])) + 1e-6, (name, fd, g[i])
 
 
+@pytest.mark.slow
 def test_sensitivity_to_planner_parameters_matches_finite_differences():
     names = ("force_limit", "planner.safety_margin", "planner.reactivity")
     with pytest.raises(ValueError, match="unknown gain"):

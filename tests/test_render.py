@@ -284,6 +284,7 @@ def test_crop_auto_holds_the_path_and_the_pedestrians_near_it():
         scene([4.8, 0.0], "tight")
 
 
+@pytest.mark.slow
 def test_crowd_run_title_names_the_planner_and_auto_crops(run, tmp_path):
     """A crowd run (configs/crowd.toml's tables, 1 scenario of 1 s, the modulated DS): the
     title names the planner (the linear-DS run's does not); the default crop's view holds the

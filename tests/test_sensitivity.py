@@ -35,6 +35,7 @@ def _smooth():
     return SimParams(controller=ControllerParams(mode="smooth", temperature=1.0))
 
 
+@pytest.mark.slow
 def test_forward_mode_jacobian_equals_reverse_mode():
     cfg = CONFIG
     with jax.enable_x64(True):
@@ -178,6 +179,7 @@ def test_relative_differences_use_the_sample_scale():
     assert a["correlation"] == pytest.approx(-1.0)
 
 
+@pytest.mark.slow
 def test_cli_writes_json_and_plots(tmp_path, capsys):
     cfg = tmp_path / "run.toml"
     cfg.write_text("[scenarios]\ncount = 64\nseed = 1\n[simulation]\nsubsteps = 1\n"

@@ -76,7 +76,9 @@ def tuned_bundle(tmp_path_factory):
     return str(out)
 
 
-@pytest.mark.parametrize("gains, speed", [("paper", 0.75), ("paper", 1.25), ("tuned", 1.0)])
+@pytest.mark.parametrize("gains, speed", [
+    ("paper", 0.75), pytest.param("paper", 1.25, marks=pytest.mark.slow),
+    pytest.param("tuned", 1.0, marks=pytest.mark.slow)])
 def test_hil_reproduces_the_simulated_sliding(gains, speed, tuned_bundle, tmp_path):
     bundle = "paper" if gains == "paper" else tuned_bundle
     summary = run_hil(bundle, HilScenario(speed=speed, horizon=6.0), tmp_path)
@@ -151,6 +153,7 @@ def test_hil_flags_are_checked_before_any_work(tmp_path, capsys):
     assert not (tmp_path / "o" / "runtime.jsonl").exists()
 
 
+@pytest.mark.slow
 def test_hil_on_mujoco_runs_contacts_and_agrees_with_mjx(tmp_path):
     speed = 1.0
     summary = run_hil("paper", HilScenario(speed=speed, horizon=3.5), tmp_path, plant="mujoco")
