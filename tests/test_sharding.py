@@ -1,13 +1,18 @@
 """The scenario batch split over devices (jaxslide/sharding.py, simulate's shard_map).
 
-On 2 devices — the CPU backend split in two by ``XLA_FLAGS``, which must be set before jax
-starts, so these checks run in a subprocess (this file run as a script) — the metrics,
-trajectories and gradients of ``simulate`` on a sharded batch equal those of one device up
-to float32 rounding, with each device's part of the batch in its own CPU sub-batches; the
+On D devices, in a subprocess (this file run as a script) — the metrics, trajectories and
+gradients of ``simulate`` on a sharded batch equal those of one device up to float32
+rounding, with each device's part of the batch in its own CPU sub-batches on the CPU; the
 results stay split over the devices, with no collective in the compiled forward pass; a
-batch size that is not a multiple of 2 gives exactly N results. On one device (the rest of
+batch size that is not a multiple of D gives exactly N results. On one device (the rest of
 the suite) the helpers return their input and simulate has no shard_map.
 ``global_scenarios`` is only tested in a single process.
+
+The devices are those of the platform the caller's ``JAX_PLATFORMS`` names: unset or "cpu",
+the CPU backend split in D = 2 by ``XLA_FLAGS`` (which must be set before JAX starts, hence
+the subprocess); another platform (``JAX_PLATFORMS=cuda pytest -m slow
+tests/test_sharding.py`` on a machine with several GPUs), all of its devices, the checks
+skipped where it has only one.
 """
 
 import json
@@ -39,7 +44,10 @@ SHARDED_RTOL, SHARDED_ATOL = 1e-4, 1e-4
 #: The same for the gradient of the tuning loss with respect to the sliding gains.
 GRAD_RTOL, GRAD_ATOL = 1e-4, 1e-6
 
-DEVICES = 2
+#: Devices of the forced CPU split.
+CPU_DEVICES = 2
+#: Scenarios per device of the sharded batch.
+PER_DEVICE = 6
 HORIZON = 1.0
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -74,13 +82,16 @@ def test_context_mesh_is_used():
 
 
 def _worker() -> dict:
-    """The 2-device checks, run with XLA_FLAGS set (see :func:`two_devices`)."""
-    out: dict = {"devices": jax.device_count()}
-    # Each device's 6 scenarios in two sub-batches of 4 (with padding), as a larger
-    # batch would be on the CPU; one device does the 12 in three.
+    """The D-device checks, run with the caller's platform (see :func:`sharded`)."""
+    d = jax.device_count()
+    out: dict = {"devices": d, "platform": jax.default_backend()}
+    if d < 2:
+        return out
+    # On the CPU each device's 6 scenarios go in two sub-batches of 4 (with padding), as a
+    # larger batch would; one device does the 6 D in more.
     sim.CPU_MAX_REDUCE_ELEMENTS = 2 * 4 + 1
     single = sharding.batch_mesh(jax.devices()[:1])
-    sc = generate_scenarios(ScenarioConfig(count=12, seed=5, approach_time=0.3))
+    sc = generate_scenarios(ScenarioConfig(count=PER_DEVICE * d, seed=5, approach_time=0.3))
     params = SimParams(controller=ControllerParams(mode="smooth"))
 
     def max_error(a, b):
@@ -113,13 +124,15 @@ def _worker() -> dict:
                                    for x in jax.tree_util.tree_leaves(plain)})
     out["contacted"] = int(np.sum(np.asarray(plain.metrics.contacted) > 0))
 
-    # N = 7: not a multiple of 2; exactly 7 results, those of the first 7 scenarios.
-    odd = sharding.shard_scenarios(sc.take(slice(0, 7)))
+    # N = 6 D - 1: not a multiple of D; exactly N results, those of the first N scenarios.
+    n_odd = PER_DEVICE * d - 1
+    out["n_odd"] = n_odd
+    odd = sharding.shard_scenarios(sc.take(slice(0, n_odd)))
     out["odd_input_spec"] = str(odd.nominal_speed.sharding.spec)
     odd_result = simulate(params, odd, SimConfig(horizon=HORIZON))
     out["odd_shape"] = list(odd_result.metrics.peak_force.shape)
     out["odd_excess"] = max_error(odd_result.metrics, plain.metrics.__class__(
-        **{k: getattr(plain.metrics, k)[:7] for k in METRIC_NAMES}))
+        **{k: getattr(plain.metrics, k)[:n_odd] for k in METRIC_NAMES}))
 
     # Gradient of a tuning loss w.r.t. the sliding gains, rematerialised periods.
     grad_cfg = SimConfig(horizon=HORIZON, remat=True)
@@ -156,70 +169,93 @@ def _worker() -> dict:
         a.sharding == b.sharding and np.array_equal(a, b)
         for a, b in zip(jax.tree_util.tree_leaves(glob), jax.tree_util.tree_leaves(ss)))
     try:
-        sharding.global_scenarios(sc.take(slice(0, 7)))
+        sharding.global_scenarios(sc.take(slice(0, n_odd)))
         out["global_odd_error"] = None
     except ValueError as e:
         out["global_odd_error"] = str(e)
     return out
 
 
-@pytest.fixture(scope="module")
-def two_devices() -> dict:
-    flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={DEVICES}"
-    env = dict(os.environ, XLA_FLAGS=flags.strip(), JAX_PLATFORMS="cpu")
+def worker_env(environ) -> dict:
+    """The worker's environment for a caller's ``environ``: its platform (module doc); on
+    the CPU, the forced split into CPU_DEVICES."""
+    env = dict(environ)
+    platform = environ.get("JAX_PLATFORMS", "").strip()
+    if platform in ("", "cpu"):
+        flags = f"{environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count="
+        env.update(XLA_FLAGS=(flags + str(CPU_DEVICES)).strip(), JAX_PLATFORMS="cpu")
     env["PYTHONPATH"] = os.pathsep.join([str(ROOT), str(ROOT / "tests"),
-                                         env.get("PYTHONPATH", "")])
-    proc = subprocess.run([sys.executable, __file__], env=env, capture_output=True, text=True,
-                          timeout=600, cwd=ROOT)
+                                         environ.get("PYTHONPATH", "")])
+    return env
+
+
+def test_worker_takes_the_callers_platform():
+    cpu = worker_env({"XLA_FLAGS": "--xla_dump_to=/tmp/x"})
+    assert cpu["JAX_PLATFORMS"] == "cpu"
+    assert cpu["XLA_FLAGS"] == "--xla_dump_to=/tmp/x --xla_force_host_platform_device_count=2"
+    gpu = worker_env({"JAX_PLATFORMS": "cuda"})
+    assert gpu["JAX_PLATFORMS"] == "cuda" and "XLA_FLAGS" not in gpu
+
+
+@pytest.fixture(scope="module")
+def sharded() -> dict:
+    proc = subprocess.run([sys.executable, __file__], env=worker_env(os.environ),
+                          capture_output=True, text=True, timeout=600, cwd=ROOT)
     assert proc.returncode == 0, proc.stderr[-4000:]
-    return json.loads(proc.stdout.strip().splitlines()[-1])
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    if out["devices"] < 2:
+        pytest.skip(f"the {out['platform']} platform has {out['devices']} device: the "
+                    f"sharded checks need at least 2")
+    return out
 
 
 @pytest.mark.slow
-def test_forward_sharded_equals_one_device(two_devices):
-    r = two_devices
-    assert r["devices"] == DEVICES
+def test_forward_sharded_equals_one_device(sharded):
+    r = sharded
+    if r["platform"] == "cpu":
+        assert r["devices"] == CPU_DEVICES
     assert r["plain_devices"] == [1]  # the reference really ran on one device
-    assert r["contacted"] >= 6  # the comparison covers contact, not only free driving
+    # the comparison covers contact, not only free driving
+    assert r["contacted"] >= PER_DEVICE * r["devices"] // 2
     assert r["forward_excess"] <= SHARDED_ATOL
 
 
 @pytest.mark.slow
-def test_results_stay_sharded(two_devices):
-    r = two_devices
+def test_results_stay_sharded(sharded):
+    r = sharded
     assert r["input_spec"] == "P('scenarios',)"
     assert r["output_specs"] == ["P('scenarios',)"]
-    assert r["output_devices"] == [DEVICES]
-    assert r["shard_sizes"] == [12 // DEVICES]
+    assert r["output_devices"] == [r["devices"]]
+    assert r["shard_sizes"] == [PER_DEVICE]
     assert r["collectives"] == 0
 
 
 @pytest.mark.slow
-def test_batch_not_a_multiple_of_the_devices(two_devices):
-    r = two_devices
+def test_batch_not_a_multiple_of_the_devices(sharded):
+    r = sharded
     assert r["odd_input_spec"] == "P()"  # replicated, split by simulate
-    assert r["odd_shape"] == [7]
+    assert r["odd_shape"] == [r["n_odd"]]
     assert r["odd_excess"] <= SHARDED_ATOL
 
 
 @pytest.mark.slow
-def test_gradient_sharded_equals_one_device(two_devices):
-    split, plain = np.asarray(two_devices["grad_split"]), np.asarray(two_devices["grad_plain"])
+def test_gradient_sharded_equals_one_device(sharded):
+    split, plain = np.asarray(sharded["grad_split"]), np.asarray(sharded["grad_plain"])
     assert np.all(np.isfinite(split)) and np.any(plain != 0)
     np.testing.assert_allclose(split, plain, rtol=GRAD_RTOL, atol=GRAD_ATOL)
 
 
 @pytest.mark.slow
-def test_tuner_gradient_sharded_equals_one_device(two_devices):
-    split, plain = (np.asarray(two_devices[k]) for k in ("clipped_split", "clipped_plain"))
+def test_tuner_gradient_sharded_equals_one_device(sharded):
+    split, plain = (np.asarray(sharded[k]) for k in ("clipped_split", "clipped_plain"))
     assert np.all(np.isfinite(split)) and np.any(plain[1:] != 0)
     np.testing.assert_allclose(split, plain, rtol=GRAD_RTOL, atol=GRAD_ATOL)
 
 
 @pytest.mark.slow
-def test_global_scenarios_single_process(two_devices):
-    assert two_devices["global_same"]
-    assert "multiple of 2" in two_devices["global_odd_error"]
+def test_global_scenarios_single_process(sharded):
+    assert sharded["global_same"]
+    assert f"multiple of {sharded['devices']}" in sharded["global_odd_error"]
 
 
 if __name__ == "__main__":
