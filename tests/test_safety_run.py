@@ -207,3 +207,13 @@ def test_cli_importance_run(tmp_path, capsys):
     assert 0 < overall["weighted"]["ess"] <= 6
     assert doc["differences"] == []
     assert "wrote" in capsys.readouterr().out
+
+
+def test_report_reads_the_weighted_estimate_where_there_is_one():
+    plain = {"n": 10, "events": {"sliding": {"fraction": 0.1, "lo": 0.01, "hi": 0.4}}}
+    weighted = {**plain, "weighted": {"events": {"sliding": {"estimate": 0.05, "lo": 0.02,
+                                                             "hi": 0.09}}}}
+    from jaxslide.safety.report import estimate
+    assert estimate(plain, "sliding") == (0.1, 0.01, 0.4)
+    assert estimate(weighted, "sliding") == (0.05, 0.02, 0.09)
+    assert all(np.isnan(x) for x in estimate({"n": 0}, "sliding"))
