@@ -24,10 +24,18 @@ def save_checkpoint(path: Path, tree, meta: dict) -> None:
     tmp.replace(path)
 
 
-def load_checkpoint(path: Path, template):
+def load_checkpoint(path: Path, template, *, numpy: bool = False, check_meta=None):
     """(tree shaped like ``template``, meta). A file that is not a checkpoint (not an .npz,
     truncated, without the meta entry or the leaves) or whose leaf count does not match
-    raises ValueError naming the file."""
+    raises ValueError naming the file. Only ``template``'s structure is used, not its
+    leaves' shapes.
+
+    numpy: the leaves as the NumPy arrays stored, dtypes kept (host-side state such as
+    int64 counts and float64 sums), instead of jnp arrays in JAX's default dtypes (which
+    turns them into int32 and float32 unless x64 is on).
+    check_meta: called with the meta entry before the leaves are matched to ``template``,
+    so that a caller's check that the file is of its own run raises first, with its
+    message."""
     path = Path(path)
     data = read_npz(path, "a checkpoint (.npz)")
     names = ["meta"] + [f"leaf_{i:04d}" for i in range(len(data) - 1)]
@@ -37,9 +45,12 @@ def load_checkpoint(path: Path, template):
         meta = json.loads(str(data["meta"]))
     except ValueError as e:
         raise ValueError(f"{path}: the checkpoint's meta entry is not JSON: {e}") from None
+    if check_meta is not None:
+        check_meta(meta)
     leaves = [data[name] for name in names[1:]]
     treedef = jax.tree_util.tree_structure(template)
     if treedef.num_leaves != len(leaves):
         raise ValueError(f"{path}: checkpoint holds {len(leaves)} arrays, this run expects "
                          f"{treedef.num_leaves}")
-    return jax.tree_util.tree_unflatten(treedef, [jnp.asarray(x) for x in leaves]), meta
+    convert = np.asarray if numpy else jnp.asarray
+    return jax.tree_util.tree_unflatten(treedef, [convert(x) for x in leaves]), meta

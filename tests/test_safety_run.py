@@ -157,6 +157,14 @@ def test_resume_extends_a_run_to_the_same_counts(tmp_path):
     np.testing.assert_allclose(a["overall"]["exposure"]["impulse_above_transient"]["sum"],
                                b["overall"]["exposure"]["impulse_above_transient"]["sum"],
                                rtol=1e-12)
+    # the checkpoint's accumulators come back in their own dtypes, not JAX's 32-bit defaults
+    spec = SafetySpec.from_grouping(safety.safety_grouping(draw_chunk(run.scenarios, 0, 1)[0],
+                                                           run.scenarios))
+    state = safety.SafetyState.load(tmp_path / "part" / safety.CHECKPOINT, spec, 1, False,
+                                    safety._fingerprint(run, sets, safety.SafetySettings(
+                                        count=12, chunk=4, horizon=HORIZON), {}))
+    assert state.done == 12
+    assert state.counts[0].n.dtype == np.int64 and state.counts[0].sums.dtype == np.float64
     other = safety.gain_sets(["none"], SimParams())
     with pytest.raises(ConfigError, match="another run"):
         safety.run_safety(run, other, safety.SafetySettings(count=12, chunk=4,

@@ -38,7 +38,7 @@ from jaxslide.safety.sampling import Proposal, check_proposal_config, draw_chunk
 from jaxslide.safety.stats import (CONFIDENCE, EVENTS, PairedCounts, SafetyChunk, SafetyCounts,
                                    SafetySpec)
 from jaxslide.simulate import SimConfig, SimParams, simulate
-from jaxslide.validate import ConfigError, read_npz
+from jaxslide.validate import ConfigError
 
 #: Default number of scenarios and chunk size, per platform (a CPU run of the default
 #: config, 10 s horizons, takes about a minute per gain set; a GPU run 10⁶ scenarios).
@@ -284,29 +284,20 @@ class SafetyState:
     def save(self, path: Path, fingerprint: str, settings: SafetySettings) -> None:
         save_checkpoint(path, self.tree(), {
             "fingerprint": fingerprint, "done": self.done, "seconds": self.seconds,
-            "count": settings.count, "worst_sizes": [int(w.peak.size) for w in self.worst]})
+            "count": settings.count})
 
     @classmethod
     def load(cls, path: Path, spec: SafetySpec, sets: int, paired: bool,
              fingerprint: str) -> SafetyState:
-        template = cls.empty(spec, sets, paired)
-        # The worst lists' lengths vary (≤ WORST_KEPT): the meta entry gives the template's.
-        data = read_npz(path, "a safety checkpoint (.npz)")
-        try:
-            meta = json.loads(str(data["meta"]))
-        except (KeyError, ValueError):
-            raise ConfigError(f"{path}: not a jaxslide safety checkpoint (no meta entry)") \
-                from None
-        if meta.get("fingerprint") != fingerprint:
-            raise ConfigError(f"{path}: the checkpoint is of another run (config, gain sets, "
-                              f"chunk, proposal, confidence or horizon differ; only --count "
-                              f"may change on --resume)")
-        sizes = meta.get("worst_sizes", [])
-        for w, k in zip(template.worst, sizes):
-            for f in dataclasses.fields(w):
-                setattr(w, f.name, np.resize(getattr(w, f.name), int(k)))
-        tree, meta = load_checkpoint(path, template.tree())
-        tree = jax.tree_util.tree_map(np.asarray, tree)
+        def same_run(meta):
+            if meta.get("fingerprint") != fingerprint:
+                raise ConfigError(f"{path}: the checkpoint is of another run (config, gain "
+                                  f"sets, chunk, proposal, confidence or horizon differ; only "
+                                  f"--count may change on --resume)")
+
+        # NumPy leaves: the counts are int64 and the sums float64, whatever JAX's x64 says
+        tree, meta = load_checkpoint(path, cls.empty(spec, sets, paired).tree(), numpy=True,
+                                     check_meta=same_run)
         state = cls([_counts_from(spec, a) for a in tree["counts"]],
                     [Worst(**w) for w in tree["worst"]],
                     {tuple(int(x) for x in k.split("-")): PairedCounts(spec, v)
@@ -383,8 +374,9 @@ def run_safety(run: RunConfig, sets: list[GainSet], settings: SafetySettings, ou
         state.seconds = time.perf_counter() - start
         state.save(checkpoint, fingerprint, settings)
         bar.update(rows.stop - rows.start)
-        first = state.counts[0].result()["overall"]["events"]["transient"]
-        bar.set_postfix_str(f"{sets[0].label}: transient {first['fraction']:.2e}")
+        first = state.counts[0]
+        drawn = first.events[:, EVENTS.index("transient")].sum() / first.n.sum()
+        bar.set_postfix_str(f"{sets[0].label}: transient {drawn:.2e}")
     bar.close()
     doc = _document(run, sets, settings, state, spec, probe, source, device_summary())
     (out / RESULT).with_suffix(".tmp").write_text(json.dumps(doc))
