@@ -42,6 +42,8 @@ def corner_draws(config, proposal, seed=1):
     # speed > 1.2 on a range (0.1 / 0.8) × γ₀ in [-0.05, 0.05] of [-0.5, 0.5] (0.1) × adv.
     (ScenarioConfig(speed_range=(0.5, 1.3), impact_angle_range=(-0.5, 0.5)),
      lambda v, a, b: (v > 1.2) & (np.abs(a) < 0.05), 0.125 * 0.1 * 0.2),
+    # a speed range of zero width is one speed (no tilt) × |γ₀| < 0.1 (0.1) × adversarial
+    (ScenarioConfig(speed_range=(1.0, 1.0)), lambda v, a, b: np.abs(a) < 0.1, 0.1 * 0.2),
 ])
 def test_importance_weights_unbiased_on_a_known_corner(config, corner, exact):
     """P(fast, central, adversarial) from the proposal's weighted draws equals its exact

@@ -78,45 +78,50 @@ def check_proposal_config(config: ScenarioConfig) -> None:
     """Importance sampling re-draws speed, angle and behaviour of the collision family."""
     if config.family != "collision":
         raise ConfigError(f"scenarios.family = {config.family!r}: importance sampling "
-                          f"(--proposal) draws the collision family only (allowed: "
+                          f"(--importance) draws the collision family only (allowed: "
                           f"'collision', or plain sampling)")
-
-
-def _speed_levels(config: ScenarioConfig):
-    """(values, p) of a discrete speed list, or None for a speed range."""
-    if config.speed_range is not None:
-        return None
-    values = np.asarray(config.speeds, float)
-    return values, np.full(values.size, 1.0 / values.size)
 
 
 def _unit(v, lo, hi):
     return np.zeros_like(v) if hi <= lo else (v - lo) / (hi - lo)
 
 
+def _speed_levels(config: ScenarioConfig, beta: float):
+    """(values, q', z) of a discrete speed list, p uniform over its entries: q'(v) = p exp(β u)
+    / z with z = Σ p exp(β u); None for a speed range of non-zero width. A range of zero
+    width is one level (q' = p)."""
+    if config.speed_range is not None:
+        lo, hi = config.speed_range
+        if hi > lo:
+            return None
+        values = np.array([lo], float)
+    else:
+        values = np.asarray(config.speeds, float)
+    p = 1.0 / values.size
+    tilt = np.exp(beta * _unit(values, values.min(), values.max()))
+    z = float(np.sum(p * tilt))
+    return values, p * tilt / z, z
+
+
 def _speed_ratio(config: ScenarioConfig, beta: float, speed) -> np.ndarray:
     """q'(v) / p(v) of the speed factor."""
-    levels = _speed_levels(config)
+    levels = _speed_levels(config, beta)
     if levels is None:
-        lo, hi = config.speed_range
-        u = _unit(speed, lo, hi)
+        u = _unit(speed, *config.speed_range)
         return np.ones_like(u) if beta == 0 else beta * np.exp(beta * u) / math.expm1(beta)
-    values, p = levels
-    tilt = np.exp(beta * _unit(values, values.min(), values.max()))
-    norm = float(np.sum(p * tilt))
-    return np.exp(beta * _unit(speed, values.min(), values.max())) / norm
+    values, _, z = levels
+    return np.exp(beta * _unit(speed, values.min(), values.max())) / z
 
 
 def _draw_speed(rng, config: ScenarioConfig, beta: float, n: int) -> np.ndarray:
-    levels = _speed_levels(config)
+    levels = _speed_levels(config, beta)
     if levels is None:
         lo, hi = config.speed_range
         x = rng.random(n)
         u = x if beta == 0 else np.log1p(x * math.expm1(beta)) / beta
         return lo + (hi - lo) * u
-    values, p = levels
-    q = p * np.exp(beta * _unit(values, values.min(), values.max()))
-    return rng.choice(values, size=n, p=q / q.sum())
+    values, q, _ = levels
+    return rng.choice(values, size=n, p=q)
 
 
 def _angle_law(config: ScenarioConfig, width: float):
