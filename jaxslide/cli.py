@@ -143,6 +143,18 @@ def _with_mjcf(sim, mjcf):
     return dataclasses.replace(sim, backend="mjx", mjcf=str(Path(mjcf).resolve()))
 
 
+def _load_run(args):
+    """(RunConfig, recorded tables) of ``--config`` with ``--mjcf`` and ``--plant`` applied,
+    the tables recording both (simulate and safety)."""
+    import dataclasses
+
+    from jaxslide.config import load_run_config
+
+    run = load_run_config(args.config)
+    run = dataclasses.replace(run, sim=_with_mjcf(run.sim, args.mjcf))
+    return _with_plant(run, args.plant, _record_mjcf(_run_source(args.config), run.sim))
+
+
 def _record_mjcf(source: dict, sim) -> dict:
     """The recorded config tables ``source`` with ``sim``'s backend and robot file (so that a
     run folder re-simulates with the robot it ran, ``--mjcf`` included)."""
@@ -206,18 +218,13 @@ def _run_source(config_file) -> dict:
 
 
 def _simulate(args) -> int:
-    import dataclasses
-
     import jax
 
-    from jaxslide.config import load_run_config
     from jaxslide.metrics import METRIC_NAMES, METRIC_UNITS
     from jaxslide.model.scenarios import generate_scenarios
     from jaxslide.simulate import simulate
 
-    run = load_run_config(args.config)
-    run = dataclasses.replace(run, sim=_with_mjcf(run.sim, args.mjcf))
-    run, source = _with_plant(run, args.plant, _record_mjcf(_run_source(args.config), run.sim))
+    run, source = _load_run(args)
     scenarios = generate_scenarios(run.scenarios)
     result = jax.device_get(simulate(run.params, scenarios, run.sim))
     rows = _summarise(result.metrics, scenarios)
@@ -478,14 +485,11 @@ def _safety(args) -> int:
 
     import jax
 
-    from jaxslide.config import load_run_config
     from jaxslide.safety import run as safety
     from jaxslide.safety.report import TABLE_EVENTS, estimate
     from jaxslide.safety.sampling import Proposal
 
-    run = load_run_config(args.config)
-    run = dataclasses.replace(run, sim=_with_mjcf(run.sim, args.mjcf))
-    run, source = _with_plant(run, args.plant, _record_mjcf(_run_source(args.config), run.sim))
+    run, source = _load_run(args)
     if args.seed is not None:
         run = dataclasses.replace(run, scenarios=dataclasses.replace(run.scenarios,
                                                                      seed=args.seed))
@@ -499,10 +503,9 @@ def _safety(args) -> int:
         proposal = Proposal(**{("adversarial" if k == "adversarial_share" else k): v
                                for k, v in shape.items() if v is not None})
     count, chunk = safety.default_size(jax.default_backend())
+    count = args.count if args.count is not None else count
     settings = safety.SafetySettings(
-        count=args.count if args.count is not None else count,
-        chunk=min(args.chunk if args.chunk is not None else chunk,
-                  args.count if args.count is not None else count),
+        count=count, chunk=min(args.chunk if args.chunk is not None else chunk, count),
         proposal=proposal, confidence=args.confidence,
         horizon=args.horizon if args.horizon is not None else run.sim.horizon)
     sets = safety.gain_sets(args.gains, run.params)

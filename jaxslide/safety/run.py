@@ -37,7 +37,7 @@ from jaxslide.model.scenarios import BEHAVIOURS, PEDESTRIAN_TYPES, ScenarioConfi
 from jaxslide.safety.sampling import Proposal, check_proposal_config, draw_chunk
 from jaxslide.safety.stats import (CONFIDENCE, EVENTS, PairedCounts, SafetyChunk, SafetyCounts,
                                    SafetySpec)
-from jaxslide.simulate import SimConfig, SimParams, simulate
+from jaxslide.simulate import SimParams, simulate
 from jaxslide.validate import ConfigError
 
 #: Default number of scenarios and chunk size, per platform (a CPU run of the default
