@@ -16,8 +16,7 @@ import numpy as np
 
 from jaxslide import grouping
 from jaxslide.control.sliding_ds import SlidingDSGains
-from jaxslide.metrics import (METRIC_NAMES, METRIC_UNITS, PIECEWISE_CONSTANT_METRICS,
-                              SMOOTH_COUNTERPARTS)
+from jaxslide.metrics import METRIC_UNITS, PIECEWISE_CONSTANT_METRICS, SMOOTH_COUNTERPARTS
 from jaxslide.model.scenarios import BEHAVIOURS, PEDESTRIAN_TYPES, Scenarios
 from jaxslide.simulate import SimConfig, SimParams
 from jaxslide.tune.gains import unit_of
