@@ -1,9 +1,12 @@
 """Checkpoints of training and tuning runs: a pytree's leaves in one ``.npz`` plus a JSON
-``meta`` entry, written atomically (a crash mid-write leaves the previous checkpoint)."""
+``meta`` entry, written atomically (a crash mid-write leaves the previous checkpoint); and
+the same atomic write for a run's text results (:func:`write_text_atomic`)."""
 
 from __future__ import annotations
 
 import json
+import os
+import tempfile
 from pathlib import Path
 
 import jax
@@ -22,6 +25,16 @@ def save_checkpoint(path: Path, tree, meta: dict) -> None:
         np.savez(f, meta=np.array(json.dumps(meta)),
                  **{f"leaf_{i:04d}": np.asarray(x) for i, x in enumerate(leaves)})
     tmp.replace(path)
+
+
+def write_text_atomic(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` through a temporary file in the same folder and a rename,
+    so that an interrupted write leaves the previous file (or none), never a truncated one."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    with os.fdopen(fd, "w") as f:
+        f.write(text)
+    os.replace(tmp, path)
 
 
 def load_checkpoint(path: Path, template, *, numpy: bool = False, check_meta=None):

@@ -84,8 +84,6 @@ import argparse
 import dataclasses
 import json
 import math
-import os
-import tempfile
 import time
 from pathlib import Path
 
@@ -93,6 +91,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxslide.checkpoint import write_text_atomic
 from jaxslide.geometry import QOLO_BUMPER_OFFSET, QOLO_BUMPER_RADIUS
 from jaxslide.metrics import METRIC_NAMES, Metrics
 from jaxslide.model.params import (ISO_LOWER_LEG_QUASI_STATIC_LIMIT,
@@ -100,6 +99,7 @@ from jaxslide.model.params import (ISO_LOWER_LEG_QUASI_STATIC_LIMIT,
 from jaxslide.model.scenarios import (BEHAVIOURS, PEDESTRIAN_BODY, PEDESTRIAN_TYPES,
                                       ScenarioConfig, Scenarios, build_scenarios)
 from jaxslide.ranges import SCENARIOS
+from jaxslide.tune.sensitivity.study import jsonable
 from jaxslide.validate import ConfigError
 
 OBJECTIVES = ("peak_force", "time_above", "bystander_impulse")
@@ -595,15 +595,7 @@ def _values_of(space: SearchSpace, z) -> dict:
 
 
 def _metric_dict(metrics: dict, index) -> dict:
-    return {name: _jsonable(np.asarray(metrics[name])[index]) for name in METRIC_NAMES}
-
-
-def _jsonable(x):
-    x = np.asarray(x)
-    if x.dtype == bool:
-        return bool(x)
-    v = float(x)
-    return v if math.isfinite(v) else None
+    return {name: jsonable(np.asarray(metrics[name])[index]) for name in METRIC_NAMES}
 
 
 # ---------------------------------------------------------------------------------------
@@ -644,17 +636,9 @@ def hard_set_entry(space: SearchSpace, parameters: dict, offset, keys, objective
             "objective": {"name": objective, "value": float(value)}}
 
 
-def _write_atomic(path: Path, text: str) -> None:
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
-    os.replace(tmp, path)
-
-
 def write_hard_set(path, entries: list[dict]) -> None:
     """Write ``entries`` (:func:`hard_set_entry`) as a hard-set file (atomically)."""
-    _write_atomic(Path(path), json.dumps({"format": HARD_SET_FORMAT, "version": HARD_SET_VERSION,
+    write_text_atomic(Path(path), json.dumps({"format": HARD_SET_FORMAT, "version": HARD_SET_VERSION,
                                           "scenarios": entries}, indent=1) + "\n")
 
 
@@ -988,7 +972,7 @@ def run_falsify(args, log=print) -> dict:
         plots.append(path.name)
     plot_curves(out / "curves.png", report)
     report["plots"] = plots + ["curves.png"]
-    _write_atomic(out / "falsify.json", json.dumps(report, indent=1) + "\n")
+    write_text_atomic(out / "falsify.json", json.dumps(report, indent=1) + "\n")
     ratio = report["ratio"]
     log(f"worst {args.objective}: gradient {report['worst_gradient']:.4g} "
         f"{report['unit']} vs random {report['worst_random']:.4g} {report['unit']}"

@@ -29,7 +29,7 @@ import jax
 import numpy as np
 
 from jaxslide import grouping
-from jaxslide.checkpoint import load_checkpoint, save_checkpoint
+from jaxslide.checkpoint import load_checkpoint, save_checkpoint, write_text_atomic
 from jaxslide.config.run import RunConfig
 from jaxslide.control.sliding_ds import CONTROLLERS, SlidingDSGains
 from jaxslide.grouping import Grouping
@@ -379,8 +379,7 @@ def run_safety(run: RunConfig, sets: list[GainSet], settings: SafetySettings, ou
         bar.set_postfix_str(f"{sets[0].label}: transient {drawn:.2e}")
     bar.close()
     doc = _document(run, sets, settings, state, spec, probe, source, device_summary())
-    (out / RESULT).with_suffix(".tmp").write_text(json.dumps(doc))
-    (out / RESULT).with_suffix(".tmp").replace(out / RESULT)
+    write_text_atomic(out / RESULT, json.dumps(doc))
     doc["files"] = [str(p) for p in report.write_report(doc, out)]
     return doc
 
