@@ -92,7 +92,9 @@ def test_objective_terms_by_hand_and_cvar():
                  peak_force=[260.0, 130.0, 0, 0], soft_force_rms=[5.0, 0, 0, 0],
                  soft_out_of_band_time=[0, 2.0, 0, 0],
                  progress=[4.0, 2.0, 0, 4.0], soft_frozen_time=[0, 0, 3.0, 0],
-                 hull_impulse=[0, 0, 0, 5.0], bystander_impulse=[0, 0, 0, 5.0])
+                 hull_impulse=[0, 0, 0, 5.0], bystander_impulse=[0, 0, 0, 5.0],
+                 smooth_force_error=[3.0, 0, 0, 0], smooth_std_force=[4.0, 0, 0, 0],
+                 smooth_sliding_time_above_quasi_static=[0, 0.25, 0, 0])
     terms = {k: np.asarray(v) for k, v in objective_terms(m, 4.0).items()}
     assert set(terms) == set(TERMS)
     np.testing.assert_allclose(terms["time_above_limit"], [0.5, 0, 0, 0])
@@ -103,6 +105,13 @@ def test_objective_terms_by_hand_and_cvar():
     np.testing.assert_allclose(terms["progress"], [0, 0.5, 1.0, 0])
     np.testing.assert_allclose(terms["frozen_time"], [0, 0, 3.0, 0])
     np.testing.assert_allclose(terms["hull_and_bystander_impulse"], [0, 0, 0, 1.0])
+    np.testing.assert_allclose(terms["sliding_force_rms"][0], np.sqrt(9 + 16 + 1) / 20,
+                               rtol=1e-6)
+    np.testing.assert_allclose(terms["sliding_time_above_limit"], [0, 0.25, 0, 0])
+    only_sliding = Objective(ObjectiveWeights(
+        **{k: 0.0 for k in TERMS if k != "sliding_time_above_limit"},
+        sliding_time_above_limit=2.0))
+    np.testing.assert_allclose(np.asarray(scenario_costs(only_sliding, m, 4.0)), [0, 0.5, 0, 0])
     only_progress = Objective(ObjectiveWeights(**{k: 0.0 for k in TERMS if k != "progress"}))
     costs = np.asarray(scenario_costs(only_progress, m, 4.0))
     np.testing.assert_allclose(costs, 5.0 * terms["progress"])
@@ -136,6 +145,48 @@ def test_objective_gradient_matches_central_differences():
             assert abs(g[i]) > 1e-4, name
             assert abs(fd - g[i]) <= FD_RTOL * max(abs(fd), abs(g[i])) + 1e-6, (name, fd, g[i])
 
+
+
+#: The gains tuned on the default plant (M 0.2 kg, λ_n 8, F_n 20 N, ξ_max 1 m/s): they exceed
+#: 130 N while sliding in about 5 % of default collisions (README, "Safety evidence").
+LIGHT_GAINS = {"virtual_mass": 0.2, "normal_damping": 8.0, "force_limit": 20.0,
+               "max_contact_speed": 1.0}
+
+
+def test_sliding_time_above_limit_gradient_matches_central_differences():
+    """The sliding-phase exceedance term alone, in float64 smooth mode, on the default
+    scenario of 64 whose sliding phase is longest above 130 N: the term is not negligible
+    there, and its gradient with respect to every tuned gain equals central differences."""
+    import dataclasses
+    from jaxslide.model.scenarios import generate_scenarios
+    weights = {k: 0.0 for k in TERMS} | {"sliding_time_above_limit": 1.0}
+    with jax.enable_x64(True):
+        config = tune_config_from_dict({"simulation": {"horizon": 3.0},
+                                        "controller": {"gains": LIGHT_GAINS},
+                                        "objective": {"weights": weights}})
+        params = jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float64),
+                                        training_params(config))
+        draw = _float64(generate_scenarios(dataclasses.replace(
+            config.run.scenarios, count=64, seed=3)))
+        above = np.asarray(simulate(params, draw, training_sim(config))
+                           .metrics.smooth_sliding_time_above_quasi_static)
+        worst = int(np.argmax(above))
+        assert above[worst] > 0.02, above[worst]  # [s]: some sliding above 130 N to differentiate
+        scenario = jax.tree_util.tree_map(lambda x: x[worst:worst + 1], draw)
+        f = jax.jit(lambda z: make_objective(config, params, training_sim(config))(
+            z, scenario)[0])
+        z = jnp.asarray(gain_map.to_unconstrained(params, config.settings.gains))
+        # The same run, up to z's round trip: M = 0.2 kg and ξ_max = 1 m/s are ends of their
+        # ranges, which z reaches only BOUND_MARGIN inside.
+        assert float(f(z)) == pytest.approx(above[worst], rel=1e-2)
+        g = np.asarray(jax.grad(f)(z))
+        assert np.all(np.isfinite(g))
+        for i, name in enumerate(config.settings.gains):
+            e = np.zeros_like(g)
+            e[i] = FD_STEP
+            fd = (float(f(z + e)) - float(f(z - e))) / (2 * FD_STEP)
+            assert abs(fd - g[i]) <= FD_RTOL * max(abs(fd), abs(g[i])) + 1e-9, (name, fd, g[i])
+        assert np.max(np.abs(g)) > 1e-3, g  # informative: the term moves with the gains
 
 def _float64(tree):
     return jax.tree_util.tree_map(

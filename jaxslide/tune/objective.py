@@ -24,6 +24,9 @@ term                            per scenario                                    
 ``sliding_force_rms``           RMS of f - F_n over the smooth sliding phase     0.0
                                 (√(smooth_force_error² + smooth_std_force²),
                                 after the smooth settle event) / 20 N
+``sliding_time_above_limit``    smooth time above 130 N in the sliding phase     0.0
+                                (``smooth_sliding_time_above_quasi_static``)
+                                [s] / 1 s
 ==============================  ===============================================  ======
 
 ``sliding_force_rms`` is off by default (weight 0: the objective is what it was): it is the
@@ -31,6 +34,12 @@ smooth counterpart of the exact statistics' tracking error (bias² + std² of th
 the phase after the settle event, :mod:`jaxslide.metrics`' smooth statistics), where
 ``force_tracking`` weights every in-band sample, before settling too; switch it on in
 ``[objective.weights]``.
+
+``sliding_time_above_limit`` is off by default too. ``time_above_limit`` counts every sample
+above 130 N, and most of them are the impact's, which no sliding-DS gain changes (README,
+"Safety evidence"); this term counts only the sliding phase, where the gains decide, so
+weighting it is how a run trades some of the objective's average for fewer quasi-static
+exceedances while sliding (the ``sliding`` event of ``jaxslide safety``).
 
 The weights bring every weighted term to order one at the paper's gains on the held-out set
 of ``configs/tune.toml`` (each term's value there is in the README's tuning section), with
@@ -78,7 +87,7 @@ if TYPE_CHECKING:
 
 TERMS = ("time_above_limit", "impulse_above_limit", "peak_force", "force_tracking",
          "out_of_band_time", "progress", "frozen_time", "hull_and_bystander_impulse",
-         "sliding_force_rms")
+         "sliding_force_rms", "sliding_time_above_limit")
 #: Terms renamed: the old name (in older configs' ``[objective.weights]``) → the new one.
 #: ``transient_time`` was the soft time out of the F_n band, transient and later excursions
 #: alike (not the transient time metric); ``secondary_collisions`` was the impulse on the
@@ -106,6 +115,7 @@ class ObjectiveWeights:
     frozen_time: float = 0.5
     hull_and_bystander_impulse: float = 1.0
     sliding_force_rms: float = 0.0
+    sliding_time_above_limit: float = 0.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -152,6 +162,7 @@ def objective_terms(metrics: Metrics, start_distance) -> dict[str, jnp.ndarray]:
         "sliding_force_rms": jnp.sqrt(metrics.smooth_force_error ** 2
                                       + metrics.smooth_std_force ** 2 + TRACKING_EPS ** 2)
                              / TRACKING_BAND,
+        "sliding_time_above_limit": metrics.smooth_sliding_time_above_quasi_static / TIME_SCALE,
     }
 
 
