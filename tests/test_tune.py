@@ -1,6 +1,7 @@
 """The tuner: gain reparametrisation, the objective, gradients through the loop (central
 differences), the optax and CMA-ES runs, checkpoints and resume, config errors, the CLI."""
 
+import dataclasses
 import json
 
 import jax
@@ -13,6 +14,7 @@ from jaxslide.cli import main
 from jaxslide.config import ConfigError, TuneSettings, tune_config_from_dict
 from jaxslide.control.sliding_ds import GAIN_RANGES, SlidingDSGains
 from jaxslide.metrics import METRIC_NAMES, Metrics
+from jaxslide.model.scenarios import generate_scenarios
 from jaxslide.simulate import simulate
 from jaxslide.tune import gains as gain_map
 from jaxslide.tune import optimizers, streams, tuner
@@ -138,13 +140,15 @@ def test_objective_gradient_matches_central_differences():
         z = jnp.asarray(gain_map.to_unconstrained(SlidingDSGains(), config.settings.gains))
         g = np.asarray(jax.grad(f)(z))
         assert np.all(np.isfinite(g))
-        for i, name in enumerate(config.settings.gains):
-            e = np.zeros_like(g)
-            e[i] = FD_STEP
-            fd = (float(f(z + e)) - float(f(z - e))) / (2 * FD_STEP)
-            assert abs(g[i]) > 1e-4, name
-            assert abs(fd - g[i]) <= FD_RTOL * max(abs(fd), abs(g[i])) + 1e-6, (name, fd, g[i])
+        for name, fd, gi in zip(config.settings.gains, _central_differences(f, z), g):
+            assert abs(gi) > 1e-4, name
+            assert abs(fd - gi) <= FD_RTOL * max(abs(fd), abs(gi)) + 1e-6, (name, fd, gi)
 
+
+def _central_differences(f, z) -> np.ndarray:
+    """(len(z),) central differences of the scalar f at z, step FD_STEP in each entry."""
+    steps = FD_STEP * np.eye(z.size)
+    return np.array([(float(f(z + e)) - float(f(z - e))) / (2 * FD_STEP) for e in steps])
 
 
 #: The gains tuned on the default plant (M 0.2 kg, λ_n 8, F_n 20 N, ξ_max 1 m/s): they exceed
@@ -157,8 +161,6 @@ def test_sliding_time_above_limit_gradient_matches_central_differences():
     """The sliding-phase exceedance term alone, in float64 smooth mode, on the default
     scenario of 64 whose sliding phase is longest above 130 N: the term is not negligible
     there, and its gradient with respect to every tuned gain equals central differences."""
-    import dataclasses
-    from jaxslide.model.scenarios import generate_scenarios
     weights = {k: 0.0 for k in TERMS} | {"sliding_time_above_limit": 1.0}
     with jax.enable_x64(True):
         config = tune_config_from_dict({"simulation": {"horizon": 3.0},
@@ -181,11 +183,8 @@ def test_sliding_time_above_limit_gradient_matches_central_differences():
         assert float(f(z)) == pytest.approx(above[worst], rel=1e-2)
         g = np.asarray(jax.grad(f)(z))
         assert np.all(np.isfinite(g))
-        for i, name in enumerate(config.settings.gains):
-            e = np.zeros_like(g)
-            e[i] = FD_STEP
-            fd = (float(f(z + e)) - float(f(z - e))) / (2 * FD_STEP)
-            assert abs(fd - g[i]) <= FD_RTOL * max(abs(fd), abs(g[i])) + 1e-9, (name, fd, g[i])
+        for name, fd, gi in zip(config.settings.gains, _central_differences(f, z), g):
+            assert abs(fd - gi) <= FD_RTOL * max(abs(fd), abs(gi)) + 1e-9, (name, fd, gi)
         assert np.max(np.abs(g)) > 1e-3, g  # informative: the term moves with the gains
 
 def _float64(tree):
