@@ -187,6 +187,7 @@ def test_sliding_time_above_limit_gradient_matches_central_differences():
             assert abs(fd - gi) <= FD_RTOL * max(abs(fd), abs(gi)) + 1e-9, (name, fd, gi)
         assert np.max(np.abs(g)) > 1e-3, g  # informative: the term moves with the gains
 
+
 def _float64(tree):
     return jax.tree_util.tree_map(
         lambda x: jnp.asarray(x, jnp.float64) if jnp.issubdtype(x.dtype, jnp.floating) else x,

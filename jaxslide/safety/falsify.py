@@ -638,8 +638,8 @@ def hard_set_entry(space: SearchSpace, parameters: dict, offset, keys, objective
 
 def write_hard_set(path, entries: list[dict]) -> None:
     """Write ``entries`` (:func:`hard_set_entry`) as a hard-set file (atomically)."""
-    write_text_atomic(Path(path), json.dumps({"format": HARD_SET_FORMAT, "version": HARD_SET_VERSION,
-                                          "scenarios": entries}, indent=1) + "\n")
+    write_text_atomic(path, json.dumps({"format": HARD_SET_FORMAT, "version": HARD_SET_VERSION,
+                                        "scenarios": entries}, indent=1) + "\n")
 
 
 def _entry_space(entry: dict) -> SearchSpace:
