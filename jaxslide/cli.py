@@ -29,7 +29,7 @@ from jaxslide.control.smooth import MODES, SMOOTH
 from jaxslide.config.tune import METHODS
 from jaxslide.estimation.estimators import ESTIMATORS
 from jaxslide.tune.sensitivity import (DEFAULT_FD_SAMPLES, DEFAULT_GAINS, DEFAULT_HORIZON,
-                                       PRECISIONS, SECANT_FRACTION)
+                                       PRECISIONS, SECANT_FRACTION, SECANT_SCALES)
 
 
 def _experiment_paper_speeds(args) -> int:
@@ -396,10 +396,16 @@ def _sensitivity(args) -> int:
     if params.controller.kind != "sliding_ds":
         print(f"note: controller kind {params.controller.kind!r} does not use every sliding "
               "gain; their derivatives are 0")
+    if args.secant_fraction:
+        try:
+            sens.secant_units(sens.gain_vector(params, gains), gains, sim.planner,
+                              args.secant_scale)
+        except ValueError as e:
+            raise ValueError(f"--secant-scale: {e}") from None
     scenarios = generate_scenarios(scenario_config)
     t0 = time.perf_counter()
     report = sens.run_study(params, scenarios, sim, gains, fd_samples=args.fd_samples,
-                       secant_fraction=args.secant_fraction,
+                       secant_fraction=args.secant_fraction, secant_scale=args.secant_scale,
                        angle_range=scenario_config.impact_angle_range,
                        per_scenario=args.per_scenario, precision=args.precision)
     report["config"]["config_file"] = str(args.config)
@@ -424,7 +430,8 @@ def _sensitivity(args) -> int:
     if report.get("secant_check"):
         print(f"dM/dg: derivative of the metric as computed (smooth_*: the smooth statistic, "
               f"whose phase moves with the gains); secant: ±{args.secant_fraction:g} of each "
-              f"gain's range, of the same metric; exact sec.: of the smooth statistic's exact "
+              f"gain's {'value' if args.secant_scale == 'gain' else 'range'}, of the same "
+              f"metric; exact sec.: of the smooth statistic's exact "
               f"counterpart; holds to: the largest step (of {sens.LADDER_STEPS}, FD scale to "
               f"the secant's) at which the batch-mean derivative and secant agree within "
               f"{sens.SECANT_TOLERANCE:g}; * rough: read the secant for a change of that size")
@@ -446,7 +453,8 @@ def _add_sensitivity_parser(sub):
                     "impact angle, pedestrian type and behaviour, checked against central "
                     "finite differences (float64, smooth and exact modes) on a sample, and "
                     "against secants from the FD step up to --secant-fraction of each "
-                    "gain's range (the pairs that disagree are flagged rough). "
+                    "gain's range or value (--secant-scale; the pairs that disagree are "
+                    "flagged rough). "
                     "Writes DIR/sensitivity.json, DIR/heatmap_<metric>.png and DIR/bars.png.")
     p.add_argument("--config", default="configs/default.toml",
                    help="run config (default configs/default.toml)")
@@ -467,8 +475,12 @@ def _add_sensitivity_parser(sub):
                    help="controller mode of the study (default smooth; replaces the "
                         "config's). The finite-difference check runs both modes")
     p.add_argument("--secant-fraction", type=float, default=SECANT_FRACTION,
-                   help=f"secant step as a fraction of each gain's range (default "
+                   help=f"secant step as a fraction of each gain's range or value (default "
                         f"{SECANT_FRACTION:g}; 0: no secant)")
+    p.add_argument("--secant-scale", choices=SECANT_SCALES, default=SECANT_SCALES[0],
+                   help="what --secant-fraction is a fraction of: each gain's SPEC §4 range "
+                        "(default; the same step at every operating point) or its value "
+                        "(gain: the relative change made by hand; a gain at 0 has none)")
     p.add_argument("--precision", choices=PRECISIONS, default=PRECISIONS[0],
                    help="float precision (default float64: float32 derivatives of contact "
                         "runs are off by more than 1 %% in many scenarios)")

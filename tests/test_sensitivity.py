@@ -210,3 +210,13 @@ def test_cli_rejects_a_bad_gain_before_simulating(tmp_path, capsys):
     assert main(["sensitivity", "--out", str(tmp_path), "--gains", "mass"]) == 2
     assert "unknown gain" in capsys.readouterr().err
     assert not (tmp_path / "sensitivity.json").exists()
+
+
+def test_cli_rejects_a_relative_secant_of_a_zero_gain_before_simulating(tmp_path, capsys):
+    """λ_t is 0 at the paper's gains: ±5 % of it is no step, so --secant-scale gain is refused
+    at the boundary, naming the flag and the gain (the range scale takes it)."""
+    assert main(["sensitivity", "--out", str(tmp_path), "--gains", "tangential_damping",
+                 "--secant-scale", "gain"]) == 2
+    err = capsys.readouterr().err
+    assert "--secant-scale" in err and "tangential_damping = 0" in err
+    assert not (tmp_path / "sensitivity.json").exists()

@@ -30,6 +30,50 @@ def test_ladder_steps_run_from_the_fd_scale_to_the_secant():
         sens.ladder_steps(values, names, count=1)
 
 
+#: The gain-scale secant against the same central difference worked here (the same float
+#: products of the same rollouts: only the summation order of the batch may differ).
+SECANT_RTOL = 1e-6
+
+
+def test_gain_scale_ladder_ends_at_a_fraction_of_the_gain():
+    values = np.array([2.0, 45.0])
+    names = ("virtual_mass", "force_limit")
+    np.testing.assert_allclose(sens.secant_units(values, names, scale="gain"), values)
+    np.testing.assert_allclose(sens.secant_units(values, names),
+                               sens.range_widths(names, "linear_ds"))
+    steps = sens.ladder_steps(values, names, count=3, scale="gain")
+    np.testing.assert_allclose(steps[-1], sens.SECANT_FRACTION * values)
+    np.testing.assert_allclose(steps[0], sens.FD_RELATIVE_STEP * values)
+    # ±5 % of M's range is a quarter of M = 2 kg or more; ±5 % of the gain is 0.1 kg.
+    assert sens.ladder_steps(values, names)[-1, 0] > 5 * steps[-1, 0]
+    with pytest.raises(ValueError, match="tangential_damping = 0"):
+        sens.secant_units(np.array([0.0]), ("tangential_damping",), scale="gain")
+    with pytest.raises(ValueError, match="secant scale = 'value'"):
+        sens.secant_units(values, names, scale="value")
+
+
+def test_gain_scale_secant_is_the_central_difference_over_five_percent_of_the_gain():
+    """Two scenarios, 1 s: secant_sensitivities with scale "gain" is (m(1.05 g) − m(0.95 g)) /
+    (0.1 g) per scenario, metric and gain, worked here from metric_values; and it differs
+    from the range-scale secant where the steps differ (M), so the option changes something."""
+    config = SimConfig(horizon=1.0, substeps=1)
+    sc = generate_scenarios(ScenarioConfig(count=2, seed=1))
+    params = SimParams(controller=ControllerParams(mode="smooth", temperature=1.0))
+    names = ("virtual_mass", "force_limit")
+    values = sens.gain_vector(params, names)
+    got = sens.secant_sensitivities(params, sc, config, names, scale="gain")
+    for j in range(len(names)):
+        h = sens.SECANT_FRACTION * float(values[j])
+        up = sens.metric_values(params, sc, values.at[j].set(values[j] + h), config, names)
+        down = sens.metric_values(params, sc, values.at[j].set(values[j] - h), config, names)
+        want = (np.asarray(up, float) - np.asarray(down, float)) / (2.0 * h)
+        np.testing.assert_allclose(got[..., j], want, rtol=SECANT_RTOL,
+                                   atol=SECANT_RTOL * np.abs(want).max())
+    by_range = sens.secant_sensitivities(params, sc, config, names)
+    k = list(sens.SENSITIVITY_METRICS).index("peak_force")
+    assert np.abs(got[:, k, 0] - by_range[:, k, 0]).max() > 0.01 * np.abs(got[:, k, 0]).max()
+
+
 def test_step_agreement_by_hand():
     """Four pairs (K = 4 metrics, G = 1 gain), N = 2 scenarios, three rungs: one agrees at
     every step; one departs at the third rung (40 % off); one differs in sign at the FD scale;
@@ -58,6 +102,12 @@ def test_step_agreement_by_hand():
     tiny = sens.step_agreement(jac * 1e-6, ladder * -1e-6, steps, metrics, ("a", "b", "c", "z"),
                                ("g",), ranges=np.array([20.0]))
     assert not any(v["g"]["rough"] for v in tiny.values())
+    # With the gain's value (2) as the unit, the same steps are fractions of 2, not of 20.
+    of_gain = sens.step_agreement(jac, ladder, steps, metrics, ("a", "b", "c", "z"), ("g",),
+                                  ranges=np.array([20.0]), units=np.array([2.0]))
+    assert of_gain["b"]["g"]["agrees_up_to"] == pytest.approx(0.1 / 2.0)
+    assert of_gain["a"]["g"]["fractions"] == pytest.approx([0.005, 0.05, 0.5])
+    assert of_gain["b"]["g"]["rough"] and not of_gain["a"]["g"]["rough"]
 
 
 #: The small batch of the study test: the default scenarios' conditions, 2 s.

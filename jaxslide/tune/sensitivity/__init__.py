@@ -24,7 +24,8 @@ constant in the gains: their derivative is zero almost everywhere, in both modes
 mode smooths the controller's switches, not these metric definitions; the soft_* surrogates of
 Metrics, where present, are smooth). For those,
 :func:`secant_sensitivities` gives a central difference over a finite step
-(:data:`SECANT_FRACTION` of each gain's range) on the whole batch, and the plots use it.
+(:data:`SECANT_FRACTION` of each gain's range, or of its value: :data:`SECANT_SCALES`) on the
+whole batch, and the plots use it.
 The statistics of the sliding phase and of the transient (mean, std and error of the force,
 sliding time, transient time) have a derivative, but one that holds the phase's start (a
 discrete settle event) fixed, while a finite change of a gain moves it: their smooth
@@ -59,18 +60,19 @@ from jaxslide.tune.sensitivity.fd_check import (DEFAULT_FD_SAMPLES, FD_SCALE_FLO
                                                 sample_indices)
 from jaxslide.tune.sensitivity.jacobian import (DEFAULT_GAINS, ELASTICITY_FLOOR,
                                                 FD_RELATIVE_STEP, LADDER_STEPS,
-                                                SECANT_FRACTION, SENSITIVITY_METRICS,
-                                                ZERO_DERIVATIVE, Sensitivity, as_float64,
-                                                check_gains, elasticities, finite_differences,
+                                                SECANT_FRACTION, SECANT_SCALES,
+                                                SENSITIVITY_METRICS, ZERO_DERIVATIVE,
+                                                Sensitivity, as_float64, check_gains,
+                                                elasticities, finite_differences,
                                                 forward_jacobian, gain_vector, ladder_steps,
                                                 metric_matrix, metric_values, range_widths,
                                                 secant_ladder, secant_sensitivities,
-                                                sensitivities, with_gains)
+                                                secant_units, sensitivities, with_gains)
 from jaxslide.tune.sensitivity.secant_check import (SECANT_SCALE_FLOOR, SECANT_TOLERANCE,
                                                     rough_pairs, step_agreement)
 from jaxslide.tune.sensitivity.report import (agrees_up_to, check_entry, display_kind,
                                               format_table, is_rough, plot_bars,
-                                              plot_heatmaps, write_study)
+                                              plot_heatmaps, secant_unit, write_study)
 from jaxslide.tune.sensitivity.study import (DEFAULT_HORIZON, KEY_METRICS, LADDER_SMALLEST,
                                              PRECISIONS,
                                              aggregate_by_condition, jsonable, run_study,

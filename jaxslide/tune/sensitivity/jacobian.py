@@ -35,8 +35,14 @@ FD_RELATIVE_STEP = 1e-4
 #: Below this absolute derivative scale a (metric, gain) pair counts as identically zero.
 ZERO_DERIVATIVE = 1e-9
 
-#: Secant step of :func:`secant_sensitivities`: this fraction of each gain's SPEC §4 range.
+#: Secant step of :func:`secant_sensitivities`: this fraction of each gain's secant unit.
 SECANT_FRACTION = 0.05
+
+#: What the secant fraction is a fraction of (:func:`secant_units`): "range", each gain's
+#: SPEC §4 range (the same step at every operating point), or "gain", its value (the relative
+#: change a user makes by hand: ±5 % of M's 0.2–20 kg range is ±1 kg, half of the paper's
+#: 2 kg).
+SECANT_SCALES = ("range", "gain")
 
 #: Rungs of the secant ladder (:func:`secant_ladder`), FD scale to SECANT_FRACTION.
 LADDER_STEPS = 5
@@ -200,47 +206,66 @@ def range_widths(gain_names, planner) -> np.ndarray:
                     float)
 
 
+def secant_units(values, gain_names, planner: str = "linear_ds",
+                 scale: str = "range") -> np.ndarray:
+    """(G,) what a secant fraction is a fraction of, in gain units: each gain's range width
+    (``scale`` "range") or |gain| (``scale`` "gain"; a gain at 0 has no relative step, and
+    raises a ValueError naming it)."""
+    if scale not in SECANT_SCALES:
+        raise ValueError(f"secant scale = {scale!r} is not one of {SECANT_SCALES}")
+    if scale == "range":
+        return range_widths(gain_names, planner)
+    units = np.abs(np.asarray(values, float))
+    for name, unit in zip(gain_names, units):
+        if not unit > 0.0:
+            raise ValueError(f"secant scale 'gain': {name} = 0 has no relative step; use the "
+                             f"range scale")
+    return units
+
+
 def secant_sensitivities(params: SimParams, scenarios: Scenarios,
                          config: SimConfig = SimConfig(), gains=DEFAULT_GAINS,
-                         fraction: float = SECANT_FRACTION) -> np.ndarray:
-    """(N, K, G) central difference over ± ``fraction`` of each gain's SPEC §4 range (a
-    planner parameter's tuning range; one-sided
-    where that would leave the range): the large-scale effect of a gain, informative also for
-    the PIECEWISE_CONSTANT_METRICS whose derivative is 0."""
+                         fraction: float = SECANT_FRACTION, scale: str = "range") -> np.ndarray:
+    """(N, K, G) central difference over ± ``fraction`` of each gain's secant unit
+    (:func:`secant_units`: its SPEC §4 range, a planner parameter's tuning range, or the
+    gain's value; one-sided where that would leave the range): the large-scale effect of a
+    gain, informative also for the PIECEWISE_CONSTANT_METRICS whose derivative is 0."""
     if not 0.0 < fraction <= 0.5:
         raise ValueError(f"secant fraction = {fraction} is outside (0, 0.5]")
     gain_names = check_gains(gains, config.planner)
-    return _secants(params, scenarios, config, gain_names,
-                    fraction * range_widths(gain_names, config.planner))
+    units = secant_units(gain_vector(params, gain_names), gain_names, config.planner, scale)
+    return _secants(params, scenarios, config, gain_names, fraction * units)
 
 
 def ladder_steps(values, gain_names, planner: str = "linear_ds",
                  fraction: float = SECANT_FRACTION, count: int = LADDER_STEPS,
-                 smallest: float = FD_RELATIVE_STEP) -> np.ndarray:
+                 smallest: float = FD_RELATIVE_STEP, scale: str = "range") -> np.ndarray:
     """(count, G) half-steps h of :func:`secant_ladder`, geometric from the finite-difference
     scale, ``smallest`` · max(|g|, 1) (FD_RELATIVE_STEP: where central differences converge
-    to the derivative), up to the study's secant, ``fraction`` of each gain's range."""
+    to the derivative), up to the study's secant, ``fraction`` of each gain's secant unit
+    (:func:`secant_units` for ``scale``)."""
     if count < 2:
         raise ValueError(f"ladder steps = {count} must be at least 2 (FD scale and secant)")
-    top = fraction * range_widths(gain_names, planner)
+    top = fraction * secant_units(values, gain_names, planner, scale)
     bottom = np.minimum(smallest * np.maximum(np.abs(np.asarray(values, float)), 1.0), top)
     return np.exp(np.linspace(np.log(bottom), np.log(top), count))
 
 
 def secant_ladder(params: SimParams, scenarios: Scenarios, config: SimConfig = SimConfig(),
                   gains=DEFAULT_GAINS, fraction: float = SECANT_FRACTION,
-                  count: int = LADDER_STEPS, smallest: float = FD_RELATIVE_STEP):
+                  count: int = LADDER_STEPS, smallest: float = FD_RELATIVE_STEP,
+                  scale: str = "range"):
     """Secants at the half-steps of :func:`ladder_steps`: returns ((count, G) half-steps in
     gain units, (count, N, K, G) secants). Its last rung is :func:`secant_sensitivities` at
-    ``fraction``, its first a central difference at the finite-difference step (run it in
-    float64, as :func:`finite_differences`)."""
+    ``fraction`` and ``scale``, its first a central difference at the finite-difference step
+    (run it in float64, as :func:`finite_differences`)."""
     if not 0.0 < fraction <= 0.5:
         raise ValueError(f"secant fraction = {fraction} is outside (0, 0.5]")
     gain_names = check_gains(gains, config.planner)
-    steps = ladder_steps(gain_vector(params, gain_names), gain_names, config.planner,
-                         fraction, count, smallest)
+    values = gain_vector(params, gain_names)
+    steps = ladder_steps(values, gain_names, config.planner, fraction, count, smallest, scale)
     # The last rung exactly as secant_sensitivities computes it (the same float products).
-    steps[-1] = fraction * range_widths(gain_names, config.planner)
+    steps[-1] = fraction * secant_units(values, gain_names, config.planner, scale)
     return steps, np.stack([_secants(params, scenarios, config, gain_names, h) for h in steps])
 
 

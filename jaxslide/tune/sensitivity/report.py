@@ -35,9 +35,16 @@ def is_rough(report: dict, metric: str, gain: str) -> bool:
     return bool(entry and entry["rough"])
 
 
+def secant_unit(report: dict) -> str:
+    """What the study's secant fractions are of, as text: "range" or "gain" (a study written
+    before the secant scale existed: "range")."""
+    return "the gain" if report["config"].get("secant_scale", "range") == "gain" else "range"
+
+
 def agrees_up_to(report: dict, metric: str, gain: str) -> str:
     """The largest step at which derivative and secants agree, as text: a percentage of the
-    gain's range, "-" without secants, "none" where they differ at the FD scale already."""
+    gain's range (or of its value, :func:`secant_unit`), "-" without secants, "none" where
+    they differ at the FD scale already."""
     entry = check_entry(report, metric, gain)
     if entry is None:
         return "-"
@@ -83,14 +90,16 @@ def plot_heatmaps(report: dict, out_dir: Path, metrics=KEY_METRICS) -> list[Path
             unit = f"{METRIC_UNITS.get(metric, '')}/{report['units']['gains'].get(gain, '')}"
             title = f"∂/∂ {gain} [{unit}]"
             if kind == "derivative" and is_rough(report, metric, gain):
-                title += f"\nROUGH: holds to {agrees_up_to(report, metric, gain)} of range"
+                title += (f"\nROUGH: holds to {agrees_up_to(report, metric, gain)} of "
+                          f"{secant_unit(report)}")
                 for spine in ax.spines.values():
                     spine.set_edgecolor("red")
                     spine.set_linewidth(2.0)
             ax.set_title(title, fontsize=8, color="red" if "ROUGH" in title else "black")
             fig.colorbar(im, ax=ax, fraction=0.046, pad=0.04).ax.tick_params(labelsize=6)
         axes[0][0].set_ylabel("nominal speed")
-        how = ("secant ±{:.0%} of range".format(report["config"]["secant_fraction"])
+        how = ("secant ±{:.0%} of {}".format(report["config"]["secant_fraction"],
+                                             secant_unit(report))
                if kind == "secant" else f"forward mode, {report['config']['mode']}")
         fig.suptitle(f"{metric}: mean sensitivity per speed × impact angle ({how})", fontsize=9)
         fig.tight_layout()
@@ -134,8 +143,8 @@ def plot_bars(report: dict, out_dir: Path, metrics=KEY_METRICS) -> Path:
     axes[0][0].set_ylabel("mean elasticity ∂ log m / ∂ log g")
     if report.get("secant_check"):
         fig.text(0.01, 0.01, "xx, red edge: rough (derivative and secant disagree below "
-                 f"±{report['config']['secant_fraction']:.0%} of the range)", fontsize=7,
-                 color="red")
+                 f"±{report['config']['secant_fraction']:.0%} of {secant_unit(report)})",
+                 fontsize=7, color="red")
     fig.tight_layout()
     path = out_dir / "bars.png"
     fig.savefig(path, dpi=110)
@@ -145,11 +154,11 @@ def plot_bars(report: dict, out_dir: Path, metrics=KEY_METRICS) -> Path:
 
 def format_table(report: dict, metrics=KEY_METRICS) -> str:
     """Key metrics × gains: mean forward-mode derivative, mean elasticity, mean secant
-    derivative (±secant_fraction of the range) of the same metric, and for a smooth statistic
-    the mean secant of its exact counterpart; the largest step (percentage of the gain's
-    range) at which derivative and secants agree, ``*`` for a rough pair; and the
-    finite-difference agreement per mode (fraction of the sample within tolerance, median
-    relative error)."""
+    derivative (±secant_fraction of the range or the gain) of the same metric, and for a
+    smooth statistic the mean secant of its exact counterpart; the largest step (percentage
+    of the gain's range or value, :func:`secant_unit`) at which derivative and secants
+    agree, ``*`` for a rough pair; and the finite-difference agreement per mode (fraction of
+    the sample within tolerance, median relative error)."""
     fd = report.get("finite_differences", {}).get("modes", {})
     modes = list(fd)
     metrics = [m for m in metrics if m in report["metrics"]]

@@ -24,9 +24,10 @@ from jaxslide.tune.sensitivity.fd_check import (DEFAULT_FD_SAMPLES, FD_TOLERANCE
                                                 check_against_finite_differences)
 from jaxslide.tune.sensitivity.jacobian import (DEFAULT_GAINS, ELASTICITY_FLOOR,
                                                 FD_RELATIVE_STEP, LADDER_STEPS,
-                                                SECANT_FRACTION, range_widths, as_float64,
-                                                check_gains, elasticities, gain_vector,
-                                                metric_values, secant_ladder, sensitivities)
+                                                SECANT_FRACTION, SECANT_SCALES, range_widths,
+                                                as_float64, check_gains, elasticities,
+                                                gain_vector, metric_values, secant_ladder,
+                                                secant_units, sensitivities)
 from jaxslide.tune.sensitivity.secant_check import (SECANT_SCALE_FLOOR, SECANT_TOLERANCE,
                                                     step_agreement)
 
@@ -122,12 +123,14 @@ def jsonable(x):
 
 def run_study(params: SimParams, scenarios: Scenarios, config: SimConfig, gains=DEFAULT_GAINS,
               *, fd_samples: int = DEFAULT_FD_SAMPLES, secant_fraction: float = SECANT_FRACTION,
-              angle_range=None, per_scenario: bool = False, fd_seed: int = 0,
+              secant_scale: str = SECANT_SCALES[0], angle_range=None,
+              per_scenario: bool = False, fd_seed: int = 0,
               precision: str = "float64") -> dict:
     """The whole study as a JSON-ready dict (see :func:`write_study`): the forward-mode
-    sensitivities of the batch in ``params``' mode, the secant sensitivities
-    (``secant_fraction`` 0: skipped), aggregates by condition, and the finite-difference check
-    of ``fd_samples`` scenarios in both modes (0: skipped).
+    sensitivities of the batch in ``params``' mode, the secant sensitivities over
+    ± ``secant_fraction`` of each gain's range or value (``secant_scale``, SECANT_SCALES;
+    fraction 0: skipped), aggregates by condition, and the finite-difference check of
+    ``fd_samples`` scenarios in both modes (0: skipped).
 
     precision: "float64" (default; see PRECISIONS for why) runs everything under
     ``jax.enable_x64``; "float32" runs the batch in float32 and adds ``float32_vs_float64``
@@ -136,8 +139,11 @@ def run_study(params: SimParams, scenarios: Scenarios, config: SimConfig, gains=
     gain_names = check_gains(gains, config.planner)
     if precision not in PRECISIONS:
         raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+    if secant_fraction:  # before any work: a zero gain has no relative step
+        secant_units(gain_vector(params, gain_names), gain_names, config.planner, secant_scale)
     kwargs = dict(fd_samples=fd_samples, secant_fraction=secant_fraction,
-                  angle_range=angle_range, per_scenario=per_scenario, fd_seed=fd_seed)
+                  secant_scale=secant_scale, angle_range=angle_range,
+                  per_scenario=per_scenario, fd_seed=fd_seed)
     if precision == "float32":
         report = _study(params, scenarios, config, gain_names, reference=True, **kwargs)
     else:
@@ -148,8 +154,8 @@ def run_study(params: SimParams, scenarios: Scenarios, config: SimConfig, gains=
     return report
 
 
-def _study(params, scenarios, config, gain_names, *, fd_samples, secant_fraction, angle_range,
-           per_scenario, fd_seed, reference) -> dict:
+def _study(params, scenarios, config, gain_names, *, fd_samples, secant_fraction,
+           secant_scale, angle_range, per_scenario, fd_seed, reference) -> dict:
     timing = {}
     t0 = time.perf_counter()
     sens = jax.device_get(sensitivities(params, scenarios, config, gain_names))
@@ -174,14 +180,17 @@ def _study(params, scenarios, config, gain_names, *, fd_samples, secant_fraction
         t0 = time.perf_counter()
         steps, ladder = secant_ladder(params, scenarios, config, gain_names, secant_fraction,
                                       LADDER_STEPS,
-                                      LADDER_SMALLEST["float32" if reference else "float64"])
+                                      LADDER_SMALLEST["float32" if reference else "float64"],
+                                      secant_scale)
         timing["secant_s"] = time.perf_counter() - t0
         secant = ladder[-1]
         values["secant"] = secant
         values["secant_elasticity"] = np.asarray(
             elasticities(sens.metrics, secant, sens.gain_values), float)
-        secant_check = step_agreement(jac, ladder, steps, sens.metrics, names, gain_names,
-                                      range_widths(gain_names, config.planner))
+        secant_check = step_agreement(
+            jac, ladder, steps, sens.metrics, names, gain_names,
+            range_widths(gain_names, config.planner),
+            units=secant_units(sens.gain_values, gain_names, config.planner, secant_scale))
     bins = grouping.condition_groupings(scenarios, angle_range)
     counts, _ = speed_angle_grid(jac, bins)
     grid = {"speed_labels": list(bins["speed"].labels),
@@ -203,6 +212,7 @@ def _study(params, scenarios, config, gain_names, *, fd_samples, secant_fraction
                                  for f in dataclasses.fields(SlidingDSGains)},
                    "fd_samples": fd_samples, "fd_step": FD_RELATIVE_STEP,
                    "fd_tolerance": FD_TOLERANCE, "secant_fraction": secant_fraction,
+                   "secant_scale": secant_scale,
                    "ladder_steps": LADDER_STEPS, "secant_tolerance": SECANT_TOLERANCE,
                    "secant_scale_floor": SECANT_SCALE_FLOOR,
                    "elasticity_floor": ELASTICITY_FLOOR},
