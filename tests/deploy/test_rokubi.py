@@ -10,6 +10,7 @@ import os
 import struct
 import sys
 import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -550,7 +551,11 @@ def test_fake_refuses_settings_outside_configuration_mode(pty_pair):
     fake = FakeRokubi(fds["master"], run_mode=True)
     os.write(fds["slave"], b"f,128,0,0,1C")
     assert fake.service(timeout=IO_TIMEOUT) == [b"f,128,0,0,1", b"C"]
-    assert os.read(fds["slave"], 64) == b"r,0,f,1r,0,C,0"
+    expected = b"r,0,f,1r,0,C,0"
+    got, deadline = b"", time.monotonic() + IO_TIMEOUT
+    while len(got) < len(expected) and time.monotonic() < deadline:  # the fake's two replies
+        got += os.read(fds["slave"], 64)  # may arrive in two reads on a loaded machine
+    assert got == expected
     assert fake.emit([0.0] * 6, 1) == b""  # configuration mode: no streaming
 
 
