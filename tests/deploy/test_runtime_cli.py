@@ -4,6 +4,7 @@ the loop) and SIGKILL of the loop process (the supervisor zeroes, disables and l
 
 from __future__ import annotations
 
+import collections
 import math
 import os
 import signal
@@ -27,6 +28,8 @@ TESTS = os.path.dirname(os.path.abspath(__file__))
 DEPLOY = os.path.abspath(os.path.join(TESTS, "..", "..", "deploy"))
 #: How long the process tests wait for the loop to reach a state [s] (1 s calibration + start).
 WAIT = 30.0
+#: Tries of a supervised run whose loop a loaded test machine stalled (run_supervised).
+STALL_TRIES = 3
 #: Slack on the kill test's time bound [s] (scheduling on a shared 2-core machine).
 KILL_SLACK = 0.3
 #: The supervised runs' nominal speed [m/s], and the ACTIVE cycles the process tests wait
@@ -219,16 +222,67 @@ def start_supervised(tmp_path):
     return proc, tmp_path / "run.jsonl", wheels
 
 
+class Stalled(Exception):
+    """The loop latched ``loop.LATE``: the test machine stalled it for over 2 periods."""
+
+
+def stalled(contents) -> bool:
+    return any("loop.LATE" in c.get("faults", ()) for c in contents.cycles) or any(
+        e.get("fault") == "loop.LATE" for e in contents.events)
+
+
 def wait_active(proc, log_path, cycles=MOVING_CYCLES):
     deadline = time.monotonic() + WAIT
+    contents = None
     while time.monotonic() < deadline:
         assert proc.poll() is None, proc.stderr.read()
         if log_path.exists():
             contents = read_log(log_path)
+            if stalled(contents):
+                raise Stalled(_log_summary(contents))
             if sum(c["state"] == "ACTIVE" for c in contents.cycles) >= cycles:
                 return contents
         time.sleep(0.05)
-    raise AssertionError("the loop did not become ACTIVE")
+    raise AssertionError(f"the loop did not become ACTIVE for {cycles} cycles in {WAIT} s: "
+                         f"{_log_summary(contents)}")
+
+
+def run_supervised(tmp_path, act):
+    """Start a supervised run, wait until it moves, then ``act(proc)`` (a signal, say) and
+    wait for the supervisor to exit. Returns ``(proc, err, contents at ACTIVE, final log,
+    wheels file)``. A run whose loop latched ``loop.LATE`` (stopped the robot, correctly,
+    because a loaded test machine stalled it for over 2 periods: not what these tests check)
+    is tried again in a fresh folder, at most :data:`STALL_TRIES` times in all."""
+    for attempt in range(1, STALL_TRIES + 1):
+        folder = tmp_path / f"try{attempt}"
+        folder.mkdir()
+        proc, log_path, wheels = start_supervised(folder)
+        try:
+            contents = wait_active(proc, log_path)
+            act(proc, contents)
+            _, err = proc.communicate(timeout=WAIT)
+        except Stalled as e:
+            if attempt == STALL_TRIES:
+                raise AssertionError(f"the loop latched loop.LATE in all {STALL_TRIES} tries "
+                                     f"(the test machine stalls it): {e}") from None
+            continue
+        finally:
+            proc.kill()
+        final = read_log(log_path)
+        if not stalled(final):
+            break
+    return proc, err, contents, final, wheels
+
+
+def _log_summary(contents) -> str:
+    """The states the log went through, its faults and its last events, for a failure's
+    message (a loop that latched ERROR, say after a stall of the test machine, says so)."""
+    if contents is None:
+        return "no log was written"
+    states = collections.Counter(c["state"] for c in contents.cycles)
+    faults = collections.Counter(f for c in contents.cycles for f in c.get("faults", ()))
+    events = [{k: v for k, v in e.items() if k != "type"} for e in contents.events[-4:]]
+    return f"cycles by state {dict(states)}, faults {dict(faults)}, last events {events}"
 
 
 def wheel_lines(path):
@@ -237,17 +291,12 @@ def wheel_lines(path):
 
 
 def test_sigterm_zeroes_flushes_and_exits_143(tmp_path):
-    proc, log_path, wheels = start_supervised(tmp_path)
-    try:
-        contents = wait_active(proc, log_path)
-        proc.send_signal(signal.SIGTERM)  # to the supervisor, which forwards it
-        _, err = proc.communicate(timeout=WAIT)
-    finally:
-        proc.kill()
+    # to the supervisor, which forwards it
+    proc, err, contents, final, wheels = run_supervised(
+        tmp_path, lambda proc, contents: proc.send_signal(signal.SIGTERM))
     assert proc.returncode == 128 + signal.SIGTERM
     lines = [line for line in err.splitlines() if line.strip()]
     assert len(lines) == 1 and "SIGTERM: zero command, outputs disabled" in lines[0]
-    final = read_log(log_path)
     assert final.skipped == 0
     assert [e["event"] for e in final.events[-3:]] == ["fault", "shutdown", "transition"]
     assert final.events[-3]["fault"] == "loop.SIGNAL" and final.events[-1]["to"] == "FINALIZED"
@@ -260,19 +309,18 @@ def test_sigterm_zeroes_flushes_and_exits_143(tmp_path):
 
 
 def test_sigkill_of_the_loop_process_supervisor_zeroes_disables_and_logs(tmp_path):
-    proc, log_path, wheels = start_supervised(tmp_path)
-    try:
-        contents = wait_active(proc, log_path)
-        loop_pid = contents.header["pid"]
-        assert loop_pid != proc.pid and contents.header["supervisor_pid"] == proc.pid
-        t_kill = time.monotonic()
-        os.kill(loop_pid, signal.SIGKILL)
-        _, err = proc.communicate(timeout=WAIT)
-    finally:
-        proc.kill()
+    kill_times = []
+
+    def kill_the_loop(proc, contents):
+        kill_times.append(time.monotonic())
+        os.kill(contents.header["pid"], signal.SIGKILL)
+
+    proc, err, contents, final, wheels = run_supervised(tmp_path, kill_the_loop)
+    loop_pid = contents.header["pid"]
+    assert loop_pid != proc.pid and contents.header["supervisor_pid"] == proc.pid
+    t_kill = kill_times[-1]
     assert proc.returncode == 128 + signal.SIGKILL
     assert "killed by SIGKILL" in err and "zeroed and disabled" in err
-    final = read_log(log_path)
     assert final.skipped in (0, 1)
     assert final.records[-1]["event"] == "supervisor"
     assert final.records[-1]["reason"] == "killed by SIGKILL"
