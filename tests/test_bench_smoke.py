@@ -6,6 +6,7 @@ import json
 import os
 import subprocess
 import sys
+import tarfile
 import time
 from pathlib import Path
 
@@ -429,3 +430,34 @@ def test_compare_outputs_finds_every_difference_and_maps_the_renamed_terms(tmp_p
         (tmp_path / name / "x.json").write_text(json.dumps(tree))
     assert main([str(tmp_path / "before"), str(tmp_path / "after")]) == 1
     assert main([str(tmp_path / "before"), str(tmp_path / "before")]) == 0
+
+
+@pytest.mark.slow
+def test_gpu_suite_quick_runs_the_chosen_steps_and_packs_them(tmp_path):
+    """benchmarks/gpu_suite.sh at toy sizes (QUICK=1) on three of its steps (ONLY): each writes
+    its log ending in its exit status and its JSON at the quick batches; the unchosen steps
+    leave nothing; the archive (PACK) holds every step's log; the tuning runs are timed."""
+    out, pack = tmp_path / "suite", tmp_path / "suite.tgz"
+    env = {**os.environ, "QUICK": "1", "ONLY": "forward forward_before tune",
+           "PACK": str(pack), "PYTHON": sys.executable}
+    proc = subprocess.run(["bash", str(ROOT / "benchmarks" / "gpu_suite.sh"), str(out),
+                           str(ROOT)], cwd=tmp_path, env=env, capture_output=True, text=True,
+                          timeout=900)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    steps = ("forward", "forward_before", "tune_cold", "tune_warm")
+    for name in steps:
+        assert (out / f"{name}.log").read_text().splitlines()[-1] == f"{name}: exit 0"
+    for name in ("forward", "forward_before"):
+        report = json.loads((out / f"{name}.json").read_text())
+        assert [r["batch"] for r in report["results"]] == [64, 128]
+        assert report["config"]["horizon"] == 0.1
+    assert "roofline" in json.loads((out / "forward.json").read_text())
+    assert [line.split()[2] for line in (out / "steps.log").read_text().splitlines()] == \
+        list(steps)
+    for name in ("tune_cold", "tune_warm"):
+        assert (out / name / "gains.json").is_file()
+        assert any(line.startswith("wall_ms ") for line in (out / f"{name}.log").open())
+    assert not (out / "gradient.log").exists() and not (out / "lstm.log").exists()
+    with tarfile.open(pack) as archive:
+        names = set(archive.getnames())
+    assert {f"suite/{name}.log" for name in steps} <= names
