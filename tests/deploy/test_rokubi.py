@@ -552,9 +552,10 @@ def test_fake_refuses_settings_outside_configuration_mode(pty_pair):
     os.write(fds["slave"], b"f,128,0,0,1C")
     assert fake.service(timeout=IO_TIMEOUT) == [b"f,128,0,0,1", b"C"]
     expected = b"r,0,f,1r,0,C,0"
-    got, deadline = b"", time.monotonic() + IO_TIMEOUT
-    while len(got) < len(expected) and time.monotonic() < deadline:  # the fake's two replies
-        got += os.read(fds["slave"], 64)  # may arrive in two reads on a loaded machine
+    slave = rokubi._FdEndpoint(fds["slave"])  # the fake's two replies may arrive in two reads
+    got, deadline = b"", time.monotonic() + IO_TIMEOUT  # on a loaded machine
+    while len(got) < len(expected) and time.monotonic() < deadline:
+        got += slave.read_available(deadline - time.monotonic())
     assert got == expected
     assert fake.emit([0.0] * 6, 1) == b""  # configuration mode: no streaming
 

@@ -261,17 +261,16 @@ def run_supervised(tmp_path, act):
             contents = wait_active(proc, log_path)
             act(proc, contents)
             _, err = proc.communicate(timeout=WAIT)
+            final = read_log(log_path)
+            if stalled(final):
+                raise Stalled(_log_summary(final))
+            return proc, err, contents, final, wheels
         except Stalled as e:
             if attempt == STALL_TRIES:
                 raise AssertionError(f"the loop latched loop.LATE in all {STALL_TRIES} tries "
                                      f"(the test machine stalls it): {e}") from None
-            continue
         finally:
             proc.kill()
-        final = read_log(log_path)
-        if not stalled(final):
-            break
-    return proc, err, contents, final, wheels
 
 
 def _log_summary(contents) -> str:
